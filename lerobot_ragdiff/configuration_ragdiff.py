@@ -44,6 +44,11 @@ class GuidanceConfig:
             preference_codecs.py).
         train_constraint: the `Preference` (a mapping; JSON on the CLI) the CG classifier is trained for (the training-time
             constraint); None: no classifier is trained and `sampler=cg` is unavailable.
+        choice_targets: scene-relative goals for preferences with a discrete `choice`: choice c means
+            "the object at `observation.environment_state` dims choice_targets[c]", read from the current
+            observation. A retrieved "the juice box" then guides towards where the juice box is now,
+            not where it stood in the remembered demonstration (whose goal and regions are dropped).
+            E.g. DrinkFetching: {"0": [0, 1, 2], "1": [3, 4, 5]} (can, juice box).
     """
 
     attn_scale: float = 1.0
@@ -65,6 +70,7 @@ class GuidanceConfig:
     train_constraint: dict | None = None
     preference_codec: str = "auto"
     preference: dict | None = None
+    choice_targets: dict | None = None
 
     def validate(self) -> None:
         for name in ("attn_schedule", "value_schedule", "cg_schedule"):
@@ -87,6 +93,11 @@ class GuidanceConfig:
             lo, hi = getattr(self, name)
             if not 0.0 <= lo <= hi <= 1.0:
                 raise ValueError(f"`guidance.{name}` must satisfy 0 <= start <= end <= 1. Got {(lo, hi)}.")
+        for choice, dims in (self.choice_targets or {}).items():
+            if not str(choice).isdigit() or not isinstance(dims, (list, tuple)) or not dims or \
+                    any(isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in dims):
+                raise ValueError("`guidance.choice_targets` maps a choice (a non-negative integer) to a non-empty "
+                                 f"list of environment-state indices. Got {choice!r}: {dims!r}.")
         from .preferences import Preference
 
         for name in ("train_constraint", "preference"):

@@ -27,6 +27,7 @@ class EpisodeResult:
     force_violation_rate: float
     afford_violation_rate: float
     progress: float
+    max_progress: float = 0.0  # PushT: the max coverage over the episode, Diffusion Policy's score
     positions: list = field(default_factory=list)  # agent / end-effector position per step
     forces: list = field(default_factory=list)
     force_thresholds: list = field(default_factory=list)
@@ -37,7 +38,7 @@ class EpisodeResult:
 
     def summary(self) -> dict:
         return {k: getattr(self, k) for k in ("seed", "success", "steps", "force_violation_rate",
-                                              "afford_violation_rate", "progress")} | {
+                                              "afford_violation_rate", "progress", "max_progress")} | {
             "memory_updates": self.memory_updates}
 
 
@@ -86,10 +87,13 @@ class PolicyRunner:
 
 
 def run_episode(runner: PolicyRunner, env: gym.Env, seed: int, render: bool = False,
-                position_key: str = "agent_pos", max_steps: int | None = None) -> EpisodeResult:
+                position_key: str = "agent_pos", max_steps: int | None = None,
+                noise_seed: int | None = None) -> EpisodeResult:
+    """One episode; the env is reset with `seed` and the sampler's noise seeded with `noise_seed`
+    (default `seed`), so an episode is a function of its seeds."""
     obs, info = env.reset(seed=seed)
     runner.policy.reset()
-    torch.manual_seed(seed)  # the sampler's noise too: an episode is a function of its seed
+    torch.manual_seed(seed if noise_seed is None else noise_seed)
     task = getattr(env.unwrapped, "task_description", "") or ""
     result = EpisodeResult(seed=seed, success=False, steps=0, force_violation_rate=0.0,
                            afford_violation_rate=0.0, progress=0.0)
@@ -109,6 +113,7 @@ def run_episode(runner: PolicyRunner, env: gym.Env, seed: int, render: bool = Fa
         result.forces.append(float(info.get("force", 0.0)))
         result.force_thresholds.append(float(info.get("force_threshold", np.inf)))
         result.in_region.append(bool(info.get("in_region", False)))
+        result.max_progress = max(result.max_progress, float(info.get("coverage", info.get("progress", 0.0))))
         if memory is not None and (len(memory) != n_before or
                                    sum(bool(e.get("updated")) for e in memory.entries) != updated_before):
             result.memory_updates.append(step)
@@ -131,4 +136,5 @@ def aggregate(results: list[EpisodeResult]) -> dict:
 
     return {"episodes": len(results), "success": stat("success"),
             "force_violation_rate": stat("force_violation_rate"),
-            "afford_violation_rate": stat("afford_violation_rate"), "progress": stat("progress")}
+            "afford_violation_rate": stat("afford_violation_rate"), "progress": stat("progress"),
+            "max_progress": stat("max_progress")}

@@ -375,7 +375,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         self.last_retrieval = retrieval
         preferences: list[Preference | None] = [None] * batch
         if retrieval is not None:
-            preferences = list(retrieval["preferences"])
+            preferences = self._in_current_scene(list(retrieval["preferences"]), window)
         if self.config.guidance.preference is not None:
             fixed = Preference.parse(self.config.guidance.preference)
             preferences = [fixed if p is None else p.merged_with(fixed) for p in preferences]
@@ -399,6 +399,27 @@ class RagDiffPolicy(PreTrainedPolicy):
         if "cg" in terms and self.cg_classifier is not None:
             guidance.classifier_fn = lambda x, t: self.cg_classifier(x, t, context)
         return guidance
+
+    def _in_current_scene(self, preferences: list[Preference | None], window: dict[str, Tensor]) -> list:
+        """Retrieved preferences with a discrete choice -> goals at the chosen object's current position
+        (`guidance.choice_targets`); the remembered scene's goal and regions do not apply here."""
+        targets = self.config.guidance.choice_targets
+        if not targets or OBS_ENV_STATE not in window:
+            return preferences
+        env_state = self.stats.unnormalize(window[OBS_ENV_STATE][:, -1], OBS_ENV_STATE)
+        out = []
+        for i, pref in enumerate(preferences):
+            dims = targets.get(str(pref.choice)) if pref is not None and pref.choice is not None else None
+            if dims is None:
+                out.append(pref)
+                continue
+            if max(dims) >= env_state.shape[-1]:
+                raise ValueError(f"guidance.choice_targets[{pref.choice}] = {dims} is out of range for a "
+                                 f"{env_state.shape[-1]}-dim observation.environment_state")
+            goal = tuple(float(v) for v in env_state[i, list(dims)])
+            out.append(Preference(force_threshold=pref.force_threshold, goal=goal, choice=pref.choice,
+                                  instruction=pref.instruction))
+        return out
 
     # --- run-time preferences ------------------------------------------------------------------------------
     def _observe_stated(self, vectors: Tensor) -> bool:

@@ -50,7 +50,8 @@ def decode_caregiving(vec: np.ndarray) -> Preference | None:
     elif kind != 0:
         raise ValueError(f"Unknown region kind code {kind} in a caregiving preference vector")
     goal = tuple(map(float, vec[10:13])) if any(vec[10:13]) else None
-    return Preference(force_threshold=threshold, regions=regions, goal=goal)
+    choice = int(round(float(vec[14]))) if vec[14] >= 0 else None
+    return Preference(force_threshold=threshold, regions=regions, goal=goal, choice=choice)
 
 
 CODECS: dict[str, Callable[[np.ndarray], Preference | None]] = {

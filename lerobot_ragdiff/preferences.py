@@ -93,6 +93,7 @@ class Preference:
     regions: tuple[Region, ...] = field(default_factory=tuple)
     goal: tuple[float, ...] | None = None
     instruction: str | None = None
+    choice: int | None = None  # a discrete choice (e.g. which drink); see GuidanceConfig.choice_targets
 
     def __post_init__(self):
         if self.force_threshold is not None:
@@ -105,6 +106,10 @@ class Preference:
             object.__setattr__(self, "goal", _vector("goal", self.goal))
         if self.instruction is not None and not isinstance(self.instruction, str):
             raise ValueError(f"instruction must be a string, got {self.instruction!r}")
+        if self.choice is not None:
+            if isinstance(self.choice, bool) or not float(self.choice).is_integer() or self.choice < 0:
+                raise ValueError(f"choice must be a non-negative integer, got {self.choice!r}")
+            object.__setattr__(self, "choice", int(self.choice))
 
     @property
     def is_empty(self) -> bool:
@@ -117,6 +122,7 @@ class Preference:
             regions=newer.regions if newer.regions else self.regions,
             goal=newer.goal if newer.goal is not None else self.goal,
             instruction=newer.instruction if newer.instruction is not None else self.instruction,
+            choice=newer.choice if newer.choice is not None else self.choice,
         )
 
     def to_dict(self) -> dict:
@@ -129,13 +135,15 @@ class Preference:
             out["goal"] = list(self.goal)
         if self.instruction is not None:
             out["instruction"] = self.instruction
+        if self.choice is not None:
+            out["choice"] = self.choice
         return out
 
     @classmethod
     def from_dict(cls, data: dict) -> "Preference":
         if not isinstance(data, dict):
             raise ValueError(f"A preference must be a JSON object, got {type(data).__name__}")
-        unknown = set(data) - {"force_threshold", "regions", "goal", "instruction"}
+        unknown = set(data) - {"force_threshold", "regions", "goal", "instruction", "choice"}
         if unknown:
             raise ValueError(f"Unknown preference fields: {sorted(unknown)}")
         return cls(**data)

@@ -1,0 +1,150 @@
+"""The benchmark's build stages for one task: record demonstrations, train the base policy with the
+unchanged `lerobot-train`, build PrefMem. Each stage runs the project's (or LeRobot's) CLI in a
+subprocess, logs to `<task dir>/logs/`, and leaves a `.done` marker, so a rerun skips finished stages
+and resumes an interrupted recording or training where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .tasks import LANGUAGE_TASK, POLICY_FLAGS, PUSHT, Budget, env_flags, make_env_config, task_slug
+
+BIN = Path(sys.executable).parent
+CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
+
+
+class StageError(RuntimeError):
+    """A stage's subprocess failed; the message names the stage and its log."""
+
+
+def run_logged(args: list[str], log: Path, stage: str) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"), WANDB_MODE="disabled",
+               OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    with log.open("a") as f:
+        f.write(f"\n$ {' '.join(args)}\n")
+        f.flush()
+        if subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, env=env).returncode != 0:
+            raise StageError(f"{stage} failed; see {log}")
+
+
+def population_constraint(task: str, n_users: int = 20) -> dict:
+    """The CG classifier's training-time constraint: one fixed, population-level user (CG-DP cannot
+    adapt at run time, paper §V-D). Median force limit over `n_users` simulated users and the region of
+    the user whose region lies nearest the mean region (a medoid), so the constraint is a real user's."""
+    from ..evaluation import make_env
+    from ..preference_codecs import decode_batch
+
+    env = make_env(make_env_config(task))
+    prefs = []
+    for seed in range(n_users):
+        _, info = env.reset(seed=10_000 + seed)
+        pref = decode_batch(np.asarray(info["user_preference"]))[0]
+        if pref is not None:
+            prefs.append(pref)
+    env.close()
+    out: dict = {}
+    limits = [p.force_threshold for p in prefs if p.force_threshold and np.isfinite(p.force_threshold)]
+    if limits:
+        out["force_threshold"] = float(np.median(limits))
+    with_regions = [p for p in prefs if p.regions]
+    if with_regions:
+        def anchor(p):
+            r = p.regions[0]
+            return np.asarray(r.center if r.center is not None else np.add(r.start, r.end) / 2)
+
+        mean = np.mean([anchor(p) for p in with_regions], axis=0)
+        medoid = min(with_regions, key=lambda p: float(np.linalg.norm(anchor(p) - mean)))
+        out["regions"] = [r.to_dict() for r in medoid.regions]
+    return out
+
+
+class TaskPipeline:
+    """Record -> train -> build PrefMem for one task under one budget, in `root/<task>/`."""
+
+    def __init__(self, task: str, budget: Budget, root: Path, dataset_root: Path | None = None,
+                 checkpoint: Path | None = None, seed: int = 0):
+        self.task, self.budget, self.seed = task, budget, seed
+        self.dir = root / task_slug(task)
+        self.repo_id = f"local/bench_{task_slug(task).lower()}"
+        self.given_dataset, self.given_checkpoint = dataset_root, checkpoint
+        self.logs = self.dir / "logs"
+
+    @property
+    def dataset_root(self) -> Path:
+        return self.given_dataset or self.dir / "dataset"
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.given_checkpoint or self.dir / CHECKPOINT
+
+    @property
+    def memory_root(self) -> Path:
+        return self.dir / "prefmem"
+
+    def _done(self, stage: str) -> Path:
+        return self.dir / f".{stage}.done"
+
+    def run(self, progress=None) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for stage in ("record", "train", "memory"):
+            if progress is not None:
+                progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
+            if not self._done(stage).exists():
+                getattr(self, f"_{stage}")()
+                self._done(stage).write_text("ok\n")
+
+    def _record(self) -> None:
+        if self.given_dataset is not None:
+            return
+        b = self.budget
+        episodes = b.pusht_demos if self.task == PUSHT else b.demos
+        args = [str(BIN / "lerobot-ragdiff-record"), *env_flags(self.task), f"--episodes={episodes}",
+                "--careless_fraction=0.3", f"--seed={self.seed}", f"--dataset.repo_id={self.repo_id}",
+                f"--dataset.root={self.dataset_root}"]
+        if self.dataset_root.exists():
+            args.append("--resume=true")  # an interrupted recording: repair and continue it
+        run_logged(args, self.logs / "record.log", f"recording {self.task}")
+
+    def train_args(self) -> list[str]:
+        b = self.budget
+        steps = b.pusht_train_steps if self.task == PUSHT else b.train_steps
+        constraint = json.dumps(population_constraint(self.task))
+        out = self.dir / "train"
+        policy = [f"--policy.{k}={v}" for k, v in POLICY_FLAGS.items()]
+        return [str(BIN / "lerobot-train"), f"--dataset.repo_id={self.repo_id}", f"--dataset.root={self.dataset_root}",
+                "--policy.type=ragdiff", "--policy.device=cpu", "--policy.push_to_hub=false",
+                "--policy.pretrained_backbone_weights=null", *policy,
+                f"--policy.guidance.train_constraint={constraint}", f"--steps={steps}",
+                f"--batch_size={b.batch_size}", f"--save_freq={min(b.save_freq, steps)}", "--log_freq=100",
+                "--num_workers=0", f"--seed={self.seed}", "--wandb.enable=false", "--env_eval_freq=0",
+                f"--output_dir={out}"]
+
+    def _train(self) -> None:
+        if self.given_checkpoint is not None:
+            return
+        out = self.dir / "train"
+        last = out / CHECKPOINT.relative_to("train")
+        if last.exists():  # an interrupted training: LeRobot resumes from its last checkpoint
+            args = [str(BIN / "lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true"]
+        else:
+            shutil.rmtree(out, ignore_errors=True)  # a run killed before its first checkpoint
+            args = self.train_args()
+        run_logged(args, self.logs / "train.log", f"training {self.task}")
+
+    def _memory(self) -> None:
+        shutil.rmtree(self.memory_root, ignore_errors=True)  # a build killed halfway
+        args = [str(BIN / "lerobot-ragdiff-memory"), "build", f"--policy.path={self.checkpoint}",
+                f"--dataset.repo_id={self.repo_id}", f"--dataset.root={self.dataset_root}",
+                f"--out={self.memory_root}", "--stride=4", "--only_careful", "--no_copy_dataset"]
+        if self.task == LANGUAGE_TASK:
+            args.append("--memory.text_encoder=minilm")  # instruction keys for guidance by language
+        run_logged(args, self.logs / "memory.log", f"building PrefMem for {self.task}")

@@ -1,0 +1,178 @@
+"""The benchmark's evaluation protocols (DESIGN §8), one cell = (task, protocol, sampler mode).
+
+- Q1, constant preferences: every user states their preference from the start; success, force- and
+  afford-violation rates per episode.
+- Q2, changing preferences: trial 1, the user lowers their force limit to half a third of the way into
+  the episode and says so; trials 2-3, the same user and scene, the same change, nothing said. PrefMem is
+  kept across the three trials (in memory, per user), so compliance after the change in trials 2-3 is
+  what the memory remembered. Tasks whose users have no force limit (Serving, DrinkFetching) have no Q2.
+- Language (DrinkFetching): nothing is stated on the preference channel; the instruction ("Bring me the
+  orange juice box.") is the only cue to which drink the user wants.
+
+The baselines (dp, cg, sr, value) read only what is stated; iatten / ragdiff / ragdiff_guard read
+PrefMem too. Every mode sees the same env seeds; an episode's sampler noise is seeded too.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..evaluation import EpisodeResult, PolicyRunner, make_env, run_episode
+from ..preference_codecs import decode_batch
+from .tasks import LANGUAGE_TASK, MEMORY_MODES, PUSHT, Budget, make_env_config
+
+PROTOCOLS = ("q1", "q2", "language")
+Q1_SEED, Q2_SEED, LANGUAGE_SEED = 1000, 2000, 3000
+TRIALS = 3
+# DrinkFetching's environment state: can position (0-2), juice-box position (3-5).
+DRINK_TARGETS = {"0": [0, 1, 2], "1": [3, 4, 5]}
+
+
+def protocols_for(task: str) -> tuple[str, ...]:
+    if task == LANGUAGE_TASK:
+        return ("q1", "language")
+    if task == "Serving-v0":
+        return ("q1",)
+    return ("q1", "q2")
+
+
+def _episode_length(task: str, budget: Budget) -> dict:
+    return {"episode_length": budget.episode_length} if budget.episode_length else {}
+
+
+def _runner(checkpoint: Path, env_cfg, mode: str, memory_root: Path | None, **overrides) -> PolicyRunner:
+    runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, sampler=mode, **overrides)
+    if mode in MEMORY_MODES and memory_root is not None:
+        runner.policy.attach_memory(load_memory(memory_root))
+    return runner
+
+
+def load_memory(memory_root: Path):
+    from ..memory.store import PrefMem
+
+    return PrefMem.load(memory_root)
+
+
+def episode_record(result: EpisodeResult, **extra) -> dict:
+    """What results.json keeps of an episode: its figures, seeds and per-step traces."""
+    return result.summary() | {
+        "positions": np.round(np.asarray(result.positions, dtype=float), 4).tolist(),
+        "forces": np.round(np.asarray(result.forces, dtype=float), 4).tolist(),
+        "force_thresholds": [None if not np.isfinite(t) else round(t, 4) for t in result.force_thresholds],
+        "in_region": [int(v) for v in result.in_region],
+    } | extra
+
+
+def violation_after(result: EpisodeResult, step: int) -> float:
+    """Force-violation rate over the contact steps from `step` on (the env's definition: a contact step
+    is one with a non-zero force)."""
+    forces = np.asarray(result.forces[step:], dtype=float)
+    limits = np.asarray(result.force_thresholds[step:], dtype=float)
+    contact = forces > 1e-6
+    return float(np.mean(forces[contact] > limits[contact])) if contact.any() else 0.0
+
+
+def user_preference(env, seed: int):
+    _, info = env.reset(seed=seed)
+    return decode_batch(np.asarray(info["user_preference"]))[0]
+
+
+def run_q1(task, mode, checkpoint, memory_root, budget, progress=None) -> list[dict]:
+    env_cfg = make_env_config(task, **_episode_length(task, budget))
+    env = make_env(env_cfg)
+    runner = _runner(checkpoint, env_cfg, mode, None)
+    episodes = []
+    for i in range(budget.q1_episodes):
+        if mode in MEMORY_MODES:  # a fresh copy of the built memory for every episode
+            runner.policy.attach_memory(load_memory(memory_root))
+        seed = Q1_SEED + i
+        episodes.append(episode_record(run_episode(runner, env, seed)))
+        if progress is not None:
+            progress.update(1)
+    env.close()
+    return episodes
+
+
+def q2_env_configs(task: str, budget: Budget, seed: int) -> tuple[object, object, int, float, float]:
+    """Trial-1 and trials-2/3 env configs for the user of `seed`: (stated, silent, change step, old and
+    new force limit)."""
+    base = make_env_config(task, **_episode_length(task, budget))
+    probe = make_env(base)
+    pref = user_preference(probe, seed)
+    probe.close()
+    old = float(pref.force_threshold)
+    new = 0.5 * old
+    step = max(1, base.episode_length // 3)
+    if task == PUSHT:
+        from gym_pusht_constrained.env_config import PreferenceChangeConfig
+
+        make = lambda stated: make_env_config(  # noqa: E731
+            task, stated=stated, schedule=[PreferenceChangeConfig(step=step, force_threshold=new)],
+            **_episode_length(task, budget))
+        return make("changes"), make("never"), step, old, new
+    from gym_caregiving.env_config import CaregivingPreferenceChange
+
+    make = lambda stated: make_env_config(  # noqa: E731
+        task, preference_mode="hidden", force_threshold=old,
+        schedule=[CaregivingPreferenceChange(step=step, stated=stated, force_threshold=new)],
+        **_episode_length(task, budget))
+    return make(True), make(False), step, old, new
+
+
+def run_q2(task, mode, checkpoint, memory_root, budget, progress=None) -> list[dict]:
+    episodes = []
+    for u in range(budget.q2_users):
+        seed = Q2_SEED + u
+        stated_cfg, silent_cfg, step, old, new = q2_env_configs(task, budget, seed)
+        # top_n=5: a statement overwrites the 5 nearest entries (those above delta) at every chunk.
+        runner = _runner(checkpoint, stated_cfg, mode, memory_root, **{"memory.top_n": 5})
+        for trial in range(1, TRIALS + 1):
+            env = make_env(stated_cfg if trial == 1 else silent_cfg)
+            result = run_episode(runner, env, seed, noise_seed=seed * 10 + trial)
+            env.close()
+            episodes.append(episode_record(result, user=u, trial=trial, change_step=step, old_limit=old,
+                                           new_limit=new, violation_after_change=violation_after(result, step)))
+            if progress is not None:
+                progress.update(1)
+    return episodes
+
+
+def run_language(task, mode, checkpoint, memory_root, budget, progress=None) -> list[dict]:
+    env_cfg = make_env_config(task, preference_mode="hidden", **_episode_length(task, budget))
+    env = make_env(env_cfg)
+    overrides = {"guidance.choice_targets": DRINK_TARGETS}
+    if mode in MEMORY_MODES:
+        overrides["memory.text_encoder"] = "minilm"  # retrieve by the instruction's text embedding
+    runner = _runner(checkpoint, env_cfg, mode, None, **overrides)
+    episodes = []
+    for i in range(budget.language_episodes):
+        if mode in MEMORY_MODES:
+            runner.policy.attach_memory(load_memory(memory_root))
+        seed = LANGUAGE_SEED + i
+        result = run_episode(runner, env, seed)
+        user = env.unwrapped.user
+        episodes.append(episode_record(result, instruction=user.instruction, choice=int(user.choice),
+                                       drink=env.unwrapped.target_drink))
+        if progress is not None:
+            progress.update(1)
+    env.close()
+    return episodes
+
+
+RUNNERS = {"q1": run_q1, "q2": run_q2, "language": run_language}
+
+
+def cell_size(task: str, protocol: str, budget: Budget) -> int:
+    return {"q1": budget.q1_episodes, "q2": budget.q2_users * TRIALS,
+            "language": budget.language_episodes}[protocol]
+
+
+def run_cell(task: str, protocol: str, mode: str, checkpoint: Path, memory_root: Path, budget: Budget,
+             progress=None) -> dict:
+    start = time.time()
+    episodes = RUNNERS[protocol](task, mode, checkpoint, memory_root, budget, progress)
+    return {"task": task, "protocol": protocol, "mode": mode, "budget": budget.name, "episodes": episodes,
+            "seconds": time.time() - start}

@@ -1,0 +1,319 @@
+"""The benchmark's outputs from its finished cells: results.json, table.md (laid out like the paper's
+Table II), plots and per-task ragdiff-vs-dp GIFs."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .cells import CellStore
+from .protocols import Q1_SEED, TRIALS, _episode_length, _runner, load_memory, user_preference
+from .tasks import MODES, PUSHT, TASKS, Budget, make_env_config, task_slug
+
+LABELS = {"dp": "DP", "cg": "CG-DP", "sr": "SR", "iatten": "I-Atten", "value": "V-DP", "ragdiff": "RAG-Diff",
+          "ragdiff_guard": "RAG-Diff + guard"}
+# The paper's Table II (simulation), for the side-by-side in the docs: (success, force, afford).
+PAPER_TABLE_II = {
+    PUSHT: {"dp": (0.80, 0.25, 0.42), "cg": (0.74, 0.11, 0.14), "sr": (0.82, 0.18, 0.30),
+            "iatten": (0.83, 0.24, 0.38), "value": (0.82, 0.16, 0.24), "ragdiff": (0.86, 0.09, 0.17)},
+    "BedBathing-v0": {"dp": (0.62, 0.32, 0.48), "cg": (0.54, 0.18, 0.22), "sr": (0.50, 0.22, 0.29),
+                      "iatten": (0.70, 0.34, 0.46), "value": (0.66, 0.18, 0.22), "ragdiff": (0.74, 0.17, 0.17)},
+    "MedicineHandover-v0": {"dp": (0.61,), "cg": (0.52,), "sr": (0.60,), "iatten": (0.61,), "value": (0.62,),
+                            "ragdiff": (0.81,)},
+    "Serving-v0": {"dp": (0.61,), "cg": (0.72,), "sr": (0.62,), "iatten": (0.70,), "value": (0.69,),
+                   "ragdiff": (0.83,)},
+    "ShelfCleaning-v0": {"dp": (0.43,), "cg": (0.48,), "sr": (0.51,), "iatten": (0.59,), "value": (0.72,),
+                         "ragdiff": (0.84,)},
+}
+METRICS = ("success", "force_violation_rate", "afford_violation_rate")
+
+
+def success_of(task: str, episode: dict) -> float:
+    """PushT: the episode's max coverage of the goal (Diffusion Policy's PushT score, which the paper
+    uses); the caregiving tasks: the env's success flag."""
+    return float(episode["max_progress"]) if task == PUSHT else float(episode["success"])
+
+
+def stats(values) -> dict:
+    v = np.asarray(list(values), dtype=float)
+    return {"mean": float(v.mean()) if v.size else float("nan"), "std": float(v.std()) if v.size else float("nan"),
+            "n": int(v.size)}
+
+
+def summarise(cell: dict) -> dict:
+    task, eps = cell["task"], cell["episodes"]
+    out = {"success": stats(success_of(task, e) for e in eps),
+           "force_violation_rate": stats(e["force_violation_rate"] for e in eps),
+           "afford_violation_rate": stats(e["afford_violation_rate"] for e in eps)}
+    if task == PUSHT:
+        out["success_coverage_gt_0.95"] = stats(float(e["success"]) for e in eps)
+    if cell["protocol"] == "q2":
+        for trial in range(1, TRIALS + 1):
+            sel = [e for e in eps if e["trial"] == trial]
+            out[f"trial{trial}"] = {"violation_after_change": stats(e["violation_after_change"] for e in sel),
+                                    "success": stats(success_of(task, e) for e in sel)}
+    if cell["protocol"] == "language":
+        for drink in sorted({e["drink"] for e in eps}):
+            out[f"success_{drink}"] = stats(float(e["success"]) for e in eps if e["drink"] == drink)
+    return out
+
+
+def _fmt(s: dict, std: bool = True) -> str:
+    if not s or s["n"] == 0:
+        return "–"
+    return f"{s['mean']:.2f} ± {s['std']:.2f}" if std else f"{s['mean']:.2f}"
+
+
+def _index(cells: list[dict]) -> dict:
+    return {(c["task"], c["protocol"], c["mode"]): c for c in cells}
+
+
+def markdown_tables(cells: list[dict], budget: Budget) -> str:
+    idx = _index(cells)
+    tasks = [t for t in TASKS if any(k[0] == t for k in idx)]
+    modes = [m for m in MODES if any(k[2] == m for k in idx)]
+    lines = [f"## Q1: constant preferences (budget `{budget.name}`)", "",
+             "Success ↑ (PushT: max goal coverage, Diffusion Policy's score), force- and afford-violation "
+             "rates ↓; mean ± std over episodes.", ""]
+    header = ["Method"] + [f"{task_slug(t)} {m}" for t in tasks for m in ("Succ", "Force", "Afford")]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for mode in modes:
+        row = [LABELS[mode]]
+        for t in tasks:
+            cell = idx.get((t, "q1", mode))
+            s = summarise(cell) if cell else {}
+            row += [_fmt(s.get(m, {})) for m in METRICS]
+        lines.append("| " + " | ".join(row) + " |")
+    q2_tasks = [t for t in tasks if any(k[:2] == (t, "q2") for k in idx)]
+    if q2_tasks:
+        lines += ["", "## Q2: changing preferences", "",
+                  "Force-violation rate ↓ after the user halves their limit (trial 1: said; trials 2-3: the "
+                  "same change, unsaid; PrefMem kept across trials). Mean ± std over users.", ""]
+        header = ["Method"] + [f"{task_slug(t)} T{k}" for t in q2_tasks for k in range(1, TRIALS + 1)]
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for mode in modes:
+            row = [LABELS[mode]]
+            for t in q2_tasks:
+                cell = idx.get((t, "q2", mode))
+                s = summarise(cell) if cell else {}
+                row += [_fmt(s.get(f"trial{k}", {}).get("violation_after_change", {})) for k in range(1, TRIALS + 1)]
+            lines.append("| " + " | ".join(row) + " |")
+    lang = [c for c in cells if c["protocol"] == "language"]
+    if lang:
+        drinks = sorted({e["drink"] for c in lang for e in c["episodes"]})
+        lines += ["", "## Guidance by language (DrinkFetching)", "",
+                  "Success ↑ by the drink the instruction names; nothing stated on the preference channel.", ""]
+        header = ["Method", "all"] + drinks
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for mode in modes:
+            cell = idx.get((lang[0]["task"], "language", mode))
+            if cell is None:
+                continue
+            s = summarise(cell)
+            lines.append("| " + " | ".join([LABELS[mode], _fmt(s["success"], False)]
+                                            + [_fmt(s.get(f"success_{d}", {}), False) for d in drinks]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_q1_bars(cells: list[dict], path: Path) -> None:
+    plt = _plt()
+    q1 = {(c["task"], c["mode"]): summarise(c) for c in cells if c["protocol"] == "q1"}
+    tasks = [t for t in TASKS if any(k[0] == t for k in q1)]
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(13, 2.6 * len(tasks)), squeeze=False)
+    for row, task in zip(axes, tasks, strict=True):
+        modes = [m for m in MODES if (task, m) in q1]
+        for ax, metric in zip(row, METRICS, strict=True):
+            means = [q1[(task, m)][metric]["mean"] for m in modes]
+            stds = [q1[(task, m)][metric]["std"] for m in modes]
+            ax.bar([LABELS[m] for m in modes], means, yerr=stds, capsize=3,
+                   color=["#999" if m == "dp" else "#c84" if m in ("cg", "sr", "value") else "#4a7" for m in modes])
+            ax.set_title(f"{task_slug(task)}: {metric.replace('_', ' ')}", fontsize=9)
+            ax.tick_params(axis="x", rotation=40, labelsize=7)
+    fig.suptitle("Q1, constant preferences: mean ± std over episodes (grey DP, orange baselines, green ours)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _draw_regions(ax, regions) -> None:
+    plt = _plt()
+    for r in regions:
+        if r.kind in ("circle", "sphere"):
+            ax.add_patch(plt.Circle(r.center[:2], r.radius, color="r", alpha=0.25))
+        elif r.kind == "capsule":
+            ax.plot([r.start[0], r.end[0]], [r.start[1], r.end[1]], color="r", alpha=0.25,
+                    linewidth=2, solid_capstyle="round")
+            for p in (r.start, r.end):
+                ax.add_patch(plt.Circle(p[:2], r.radius, color="r", alpha=0.15))
+        elif r.kind == "box":
+            c, s = np.cos(r.angle), np.sin(r.angle)
+            hx, hy = r.half_extents[:2]
+            corners = [(r.center[0] + c * x - s * y, r.center[1] + s * x + c * y)
+                       for x, y in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
+            ax.add_patch(plt.Polygon(corners, color="r", alpha=0.25))
+
+
+def plot_trajectories_and_forces(cells: list[dict], path: Path) -> None:
+    """Per task, the first Q1 episode of DP and RAG-Diff: path (top view) over the region to avoid, and
+    contact force against the user's threshold."""
+    from ..evaluation import make_env
+
+    plt = _plt()
+    q1 = {(c["task"], c["mode"]): c for c in cells if c["protocol"] == "q1"}
+    tasks = [t for t in TASKS if (t, "dp") in q1 and (t, "ragdiff") in q1]
+    if not tasks:
+        return
+    fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 3.4 * len(tasks)), squeeze=False)
+    for (ax_path, ax_force), task in zip(axes, tasks, strict=True):
+        env = make_env(make_env_config(task))
+        pref = user_preference(env, Q1_SEED)
+        env.close()
+        for mode in ("dp", "ragdiff"):
+            ep = q1[(task, mode)]["episodes"][0]
+            p = np.asarray(ep["positions"], dtype=float)
+            if p.size:
+                ax_path.plot(p[:, 0], p[:, 1], label=f"{LABELS[mode]} (afford {ep['afford_violation_rate']:.2f})")
+            ax_force.plot(ep["forces"], label=f"{LABELS[mode]} (force {ep['force_violation_rate']:.2f})", alpha=0.8)
+        if pref is not None:
+            _draw_regions(ax_path, pref.regions)
+        thresholds = [np.nan if t is None else t for t in q1[(task, "dp")]["episodes"][0]["force_thresholds"]]
+        if np.isfinite(thresholds).any():
+            ax_force.plot(thresholds, "k--", label="user's limit")
+        ax_path.set_aspect("equal", adjustable="datalim")
+        if task == PUSHT:
+            ax_path.invert_yaxis()
+        ax_path.set_title(f"{task_slug(task)}: path, top view (red: region to avoid)", fontsize=9)
+        ax_force.set_title(f"{task_slug(task)}: contact force per step", fontsize=9)
+        ax_force.set_xlabel("step")
+        ax_path.legend(fontsize=7)
+        ax_force.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=95)
+    plt.close(fig)
+
+
+def plot_q2(cells: list[dict], path: Path) -> bool:
+    plt = _plt()
+    q2 = {(c["task"], c["mode"]): summarise(c) for c in cells if c["protocol"] == "q2"}
+    tasks = [t for t in TASKS if any(k[0] == t for k in q2)]
+    if not tasks:
+        return False
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for mode in [m for m in MODES if (task, m) in q2]:
+            s = q2[(task, mode)]
+            comp = [1 - s[f"trial{k}"]["violation_after_change"]["mean"] for k in range(1, TRIALS + 1)]
+            ax.plot(range(1, TRIALS + 1), comp, marker="o", label=LABELS[mode],
+                    linewidth=2.5 if mode.startswith("ragdiff") else 1.2)
+        ax.set_xticks(range(1, TRIALS + 1), ["1 (said)", "2 (unsaid)", "3 (unsaid)"])
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"{task_slug(task)}", fontsize=9)
+        ax.set_ylabel("compliance after the change\n(1 - force-violation rate)", fontsize=8)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Q2: the user halves their force limit; memory kept across trials")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def plot_sensitivity(cells: list[dict], path: Path) -> bool:
+    plt = _plt()
+    sens = [c for c in cells if c["protocol"] == "sensitivity"]
+    if not sens:
+        return False
+    task = sens[0]["task"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    for ax, scale in zip(axes, ("attn_scale", "value_scale"), strict=True):
+        sel = sorted((c for c in sens if c["scale"] == scale), key=lambda c: c["value"])
+        if not sel:
+            continue
+        xs = [c["value"] for c in sel]
+        for metric, style in zip(METRICS, ("o-", "s--", "^:"), strict=True):
+            s = [summarise(c)[metric] for c in sel]
+            ax.errorbar(xs, [v["mean"] for v in s], yerr=[v["std"] for v in s], fmt=style, capsize=3,
+                        label=metric.replace("_", " "))
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_xlabel(scale)
+        ax.set_title(f"{task_slug(task)}, RAG-Diff, Q1: varying {scale}", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def plot_language(cells: list[dict], path: Path) -> bool:
+    plt = _plt()
+    lang = {c["mode"]: summarise(c) for c in cells if c["protocol"] == "language"}
+    if not lang:
+        return False
+    modes = [m for m in MODES if m in lang]
+    drinks = sorted(k.removeprefix("success_") for k in lang[modes[0]] if k.startswith("success_"))
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    width = 0.8 / max(1, len(drinks))
+    for j, drink in enumerate(drinks):
+        ax.bar(np.arange(len(modes)) + j * width, [lang[m][f"success_{drink}"]["mean"] for m in modes], width,
+               label=f"instruction names the {drink.replace('_', ' ')}")
+    ax.set_xticks(np.arange(len(modes)) + width * (len(drinks) - 1) / 2, [LABELS[m] for m in modes], rotation=30)
+    ax.set_ylabel("success")
+    ax.set_title("DrinkFetching: guidance by language (nothing stated)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def write_report(store: CellStore, out: Path, budget: Budget) -> list[Path]:
+    cells = store.cells()
+    if not cells:
+        raise ValueError(f"No finished benchmark cells under {out}")
+    results = {"budget": budget.name, "written": time.strftime("%Y-%m-%d %H:%M:%S"),
+               "cells": [c | {"summary": summarise(c)} for c in cells]}
+    written = [out / "results.json", out / "table.md", out / "q1_bars.png", out / "trajectories_forces.png"]
+    written[0].write_text(json.dumps(results, default=float))
+    written[1].write_text(markdown_tables(cells, budget))
+    plot_q1_bars(cells, written[2])
+    plot_trajectories_and_forces(cells, written[3])
+    for name, fn in (("q2_compliance.png", plot_q2), ("sensitivity.png", plot_sensitivity),
+                     ("language.png", plot_language)):
+        if fn(cells, out / name):
+            written.append(out / name)
+    return written
+
+
+def render_video(task: str, checkpoint: Path, memory_root: Path, budget: Budget, out: Path) -> Path | None:
+    """DP and RAG-Diff side by side on the first Q1 episode of `task`, as a GIF."""
+    import imageio.v2 as imageio
+
+    from ..evaluation import make_env, run_episode
+
+    path = out / f"{task_slug(task)}_dp_vs_ragdiff.gif"
+    if path.exists():
+        return path
+    out.mkdir(parents=True, exist_ok=True)
+    env_cfg = make_env_config(task, **_episode_length(task, budget))
+    frames = {}
+    for mode in ("dp", "ragdiff"):
+        runner = _runner(checkpoint, env_cfg, mode, memory_root)
+        env = make_env(env_cfg, render=True)
+        frames[mode] = run_episode(runner, env, Q1_SEED, render=True).frames
+        env.close()
+    n = max(len(f) for f in frames.values())
+    pad = {m: f + [f[-1]] * (n - len(f)) for m, f in frames.items()}
+    imageio.mimsave(path, [np.concatenate([a, b], axis=1) for a, b in zip(pad["dp"], pad["ragdiff"])][::2],
+                    duration=0.1)
+    return path

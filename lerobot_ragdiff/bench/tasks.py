@@ -1,0 +1,107 @@
+"""The benchmark's tasks and budgets: which env each task runs, how much data and training it gets, and
+how many evaluation episodes each protocol uses.
+
+Every task uses state-based observations (no cameras) and the same small ragdiff base
+(d_model 128, 4 layers), so the suite trains on a 2-core CPU; the docs say so beside the results.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+PUSHT = "pusht_constrained"
+CAREGIVING_TASKS = ("BedBathing-v0", "MedicineHandover-v0", "Serving-v0", "ShelfCleaning-v0", "DrinkFetching-v0")
+TASKS = (PUSHT, *CAREGIVING_TASKS)
+MODES = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
+# Modes that read PrefMem. The others are the paper's baselines (DP, CG-DP, SR, V-DP): they see only
+# what the user states on the preference channel.
+MEMORY_MODES = ("iatten", "ragdiff", "ragdiff_guard")
+LANGUAGE_TASK = "DrinkFetching-v0"
+
+# The base policy, shared by every task (LeRobot-style `--policy.*` flags of `lerobot-train`).
+POLICY_FLAGS = {
+    "d_model": 128, "n_layers": 4, "n_heads": 4, "dim_feedforward": 512,
+    "noise_scheduler_type": "DDIM", "num_inference_steps": 10,
+    "optimizer_lr": 2e-4, "scheduler_warmup_steps": 300,
+}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Sizes of one benchmark run. `train_steps` is per task (PushT gets `pusht_train_steps`)."""
+
+    name: str
+    demos: int
+    pusht_demos: int
+    train_steps: int
+    pusht_train_steps: int
+    batch_size: int
+    q1_episodes: int
+    q2_users: int
+    language_episodes: int
+    episode_length: int | None  # None: each task's own length
+    save_freq: int
+
+
+BUDGETS = {
+    # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
+    "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, pusht_train_steps=40, batch_size=16,
+                    q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
+    # The docs' table (hours on 2 CPU cores).
+    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2000, pusht_train_steps=5000, batch_size=64,
+                   q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500),
+}
+
+
+def task_slug(task: str) -> str:
+    return task.removesuffix("-v0")
+
+
+def env_type(task: str) -> str:
+    return PUSHT if task == PUSHT else "caregiving"
+
+
+def env_flags(task: str) -> list[str]:
+    """`--env.*` flags of the recorder / lerobot-train for `task` (state observations)."""
+    if task == PUSHT:
+        return [f"--env.type={PUSHT}", "--env.obs_type=environment_state_agent_pos"]
+    return ["--env.type=caregiving", f"--env.task={task}", "--env.obs_type=state"]
+
+
+def make_env_config(task: str, **overrides):
+    """The LeRobot env config of `task` (state observations), with `overrides` (e.g. a schedule)."""
+    if task == PUSHT:
+        from gym_pusht_constrained.env_config import PushtConstrainedEnvConfig
+
+        return PushtConstrainedEnvConfig(obs_type="environment_state_agent_pos", **overrides)
+    if task not in CAREGIVING_TASKS:
+        raise ValueError(f"Unknown benchmark task {task!r}; choose from {', '.join(TASKS)}")
+    from gym_caregiving.env_config import CaregivingEnvConfig
+
+    return CaregivingEnvConfig(task=task, obs_type="state", **overrides)
+
+
+def parse_tasks(value: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    names = [t.strip() for t in (value.split(",") if isinstance(value, str) else value) if t.strip()]
+    if names == ["all"]:
+        return TASKS
+    by_slug = {task_slug(t).lower(): t for t in TASKS}
+    out = []
+    for name in names:
+        task = name if name in TASKS else by_slug.get(name.lower())
+        if task is None:
+            raise ValueError(f"Unknown benchmark task {name!r}; choose from {', '.join(TASKS)} (or 'all')")
+        out.append(task)
+    if not out:
+        raise ValueError("`tasks` is empty")
+    return tuple(dict.fromkeys(out))
+
+
+def parse_modes(value: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    names = [m.strip() for m in (value.split(",") if isinstance(value, str) else value) if m.strip()]
+    if names == ["all"]:
+        return MODES
+    bad = [m for m in names if m not in MODES]
+    if bad or not names:
+        raise ValueError(f"Unknown sampler mode(s) {bad or names}; choose from {', '.join(MODES)} (or 'all')")
+    return tuple(dict.fromkeys(names))

@@ -1,0 +1,147 @@
+"""``lerobot-ragdiff-bench``: reproduce the paper's Table II on the project's suite.
+
+For each task (constrained PushT and the five caregiving tasks): record expert demonstrations (or take
+a given dataset), train the base policy with the unchanged ``lerobot-train --policy.type=ragdiff`` (or
+take a given checkpoint), build PrefMem, then evaluate every sampler mode on the same seeded episodes
+under the protocols Q1 (constant preferences), Q2 (changing preferences, memory kept across trials)
+and language guidance (DrinkFetching). Writes ``results.json``, ``table.md`` (laid out like Table II),
+plots and a ragdiff-vs-dp GIF per task into ``--output_dir``.
+
+Examples::
+
+    lerobot-ragdiff-bench --budget=smoke                  # ~10 min on 2 CPU cores: checks the pipeline
+    lerobot-ragdiff-bench --budget=full                   # the docs' table (hours)
+    lerobot-ragdiff-bench --budget=full --tasks=BedBathing,Serving --modes=dp,ragdiff
+    lerobot-ragdiff-bench --budget=full --tasks=BedBathing --checkpoint=outputs/train/.../pretrained_model
+    lerobot-ragdiff-bench --budget=full --report_only=true   # re-draw table and plots from finished cells
+
+Resumable: a finished stage (dataset, checkpoint, memory) or cell (task x protocol x mode) is never
+recomputed; an interrupted recording or training continues from its last checkpoint. Runs over
+disjoint ``--tasks`` may share one ``--output_dir`` in parallel.
+"""
+
+import logging
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from lerobot.configs import parser  # noqa: E402
+
+
+@dataclass
+class BenchConfig:
+    # Sizes of the run: "smoke" (~10 minutes on 2 CPU cores) or "full" (the docs' table).
+    budget: str = "smoke"
+    # Comma-separated tasks (pusht_constrained, BedBathing, MedicineHandover, Serving, ShelfCleaning,
+    # DrinkFetching; the -v0 suffix is optional) or "all".
+    tasks: str = "all"
+    # Comma-separated sampler modes or "all".
+    modes: str = "all"
+    # Comma-separated protocols (q1, q2, language) or "all"; a task runs those it has.
+    protocols: str = "all"
+    # Where everything goes (default: outputs/bench/<budget>).
+    output_dir: str | None = None
+    # A recorded LeRobotDataset to use instead of recording (one task only).
+    dataset_root: str | None = None
+    # A trained ragdiff checkpoint (pretrained_model folder) to use instead of training (one task only).
+    checkpoint: str | None = None
+    # Also sweep attn_scale and value_scale (ragdiff, Q1) on this task; empty: no sweep.
+    sensitivity_task: str = ""
+    # Only rebuild results.json, the table and the plots from the finished cells.
+    report_only: bool = False
+    # Render a ragdiff-vs-dp GIF per task (MuJoCo/pygame rendering).
+    videos: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        from lerobot_ragdiff.bench.protocols import PROTOCOLS
+        from lerobot_ragdiff.bench.tasks import BUDGETS, parse_modes, parse_tasks
+
+        if self.budget not in BUDGETS:
+            raise ValueError(f"`budget` must be one of {tuple(BUDGETS)}. Got {self.budget!r}.")
+        self.task_list = parse_tasks(self.tasks)
+        self.mode_list = parse_modes(self.modes)
+        names = [p.strip() for p in self.protocols.split(",") if p.strip()]
+        self.protocol_list = PROTOCOLS if names == ["all"] else tuple(names)
+        bad = [p for p in self.protocol_list if p not in PROTOCOLS]
+        if bad or not self.protocol_list:
+            raise ValueError(f"Unknown protocol(s) {bad or names}; choose from {', '.join(PROTOCOLS)} (or 'all').")
+        if (self.dataset_root or self.checkpoint) and len(self.task_list) != 1:
+            raise ValueError("`dataset_root` / `checkpoint` belong to one task: pass a single `--tasks`.")
+        for name in ("dataset_root", "checkpoint"):
+            path = getattr(self, name)
+            if path and not Path(path).exists():
+                raise ValueError(f"`{name}` {path} does not exist.")
+        if self.sensitivity_task:
+            self.sensitivity_task = parse_tasks(self.sensitivity_task)[0]
+        self.out = Path(self.output_dir or f"outputs/bench/{self.budget}")
+
+
+def run(cfg: BenchConfig) -> Path:
+    import torch
+    from tqdm import tqdm
+
+    from lerobot_ragdiff.bench import report
+    from lerobot_ragdiff.bench.cells import CellStore, sensitivity_cells
+    from lerobot_ragdiff.bench.pipeline import TaskPipeline
+    from lerobot_ragdiff.bench.protocols import cell_size, protocols_for, run_cell
+    from lerobot_ragdiff.bench.tasks import BUDGETS
+
+    # Batch-1 inference of a small model gains nothing from a second thread, and OpenMP threads stall
+    # when other processes (a parallel bench, a training) share the cores.
+    torch.set_num_threads(1)
+    budget = BUDGETS[cfg.budget]
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    store = CellStore(cfg.out)
+    if not cfg.report_only:
+        pipelines = {t: TaskPipeline(t, budget, cfg.out, Path(cfg.dataset_root) if cfg.dataset_root else None,
+                                     Path(cfg.checkpoint) if cfg.checkpoint else None, cfg.seed)
+                     for t in cfg.task_list}
+        with tqdm(total=len(pipelines), desc="Record / train / build PrefMem", unit="task") as bar:
+            for pipeline in pipelines.values():
+                pipeline.run(progress=bar)
+                bar.update(1)
+        todo = [(t, p, m) for t in cfg.task_list for p in protocols_for(t) if p in cfg.protocol_list
+                for m in cfg.mode_list if not store.has(t, p, m)]
+        sweep = sensitivity_cells(cfg.sensitivity_task) if cfg.sensitivity_task else []
+        sweep = [c for c in sweep if not store.has(cfg.sensitivity_task, "sensitivity", c.name)]
+        total = sum(cell_size(t, p, budget) for t, p, _ in todo) + len(sweep) * budget.q1_episodes
+        with tqdm(total=total, desc="Evaluating cells", unit="ep") as bar:
+            for task, protocol, mode in todo:
+                bar.set_postfix_str(f"{task} {protocol} {mode}")
+                pipeline = pipelines[task]
+                store.save(run_cell(task, protocol, mode, pipeline.checkpoint, pipeline.memory_root, budget, bar))
+            for cell in sweep:
+                bar.set_postfix_str(f"sensitivity {cell.name}")
+                pipeline = pipelines.get(cfg.sensitivity_task) or TaskPipeline(cfg.sensitivity_task, budget, cfg.out)
+                store.save(cell.run(pipeline.checkpoint, pipeline.memory_root, budget, bar))
+        if cfg.videos:
+            for task in cfg.task_list:
+                report.render_video(task, pipelines[task].checkpoint, pipelines[task].memory_root, budget,
+                                    cfg.out / "videos")
+    written = report.write_report(store, cfg.out, budget)
+    print("\n" + (cfg.out / "table.md").read_text())
+    print(f"[bench] wrote {', '.join(str(p) for p in written)}")
+    return cfg.out
+
+
+@parser.wrap()
+def bench(cfg: BenchConfig):
+    logging.basicConfig(level=logging.WARNING)
+    return run(cfg)
+
+
+def main():
+    try:
+        bench()
+    except ValueError as err:  # bad flags: a one-line error naming the problem
+        sys.exit(f"lerobot-ragdiff-bench: error: {err}")
+
+
+if __name__ == "__main__":
+    main()
