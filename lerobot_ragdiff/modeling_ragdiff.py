@@ -203,7 +203,9 @@ class RagDiffPolicy(PreTrainedPolicy):
         scheduler = self.model.noise_scheduler
         t = torch.randint(0, scheduler.config.num_train_timesteps, (clean.shape[0],), device=clean.device)
         noisy = scheduler.add_noise(clean, torch.randn_like(clean), t)
-        return F.mse_loss(self.cg_classifier(noisy, t, context), torch.log1p(labels))
+        # Huber, not MSE: early log-costs are large, and LeRobot clips the gradient norm of all
+        # parameters together, so an unbounded classifier gradient would shrink the denoiser's steps.
+        return F.smooth_l1_loss(self.cg_classifier(noisy, t, context), torch.log1p(labels))
 
     # --- guidance inputs for one chunk -------------------------------------------------------------------
     @property

@@ -1,0 +1,151 @@
+"""The benchmark: flag validation, cells on disk, the report's arithmetic, scene-relative goals, and one
+end-to-end `lerobot-ragdiff-bench --budget=smoke` run over two tasks (Q1, Q2, language)."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import VENV_BIN, run_cli
+from lerobot_ragdiff.bench.cells import CellStore
+from lerobot_ragdiff.bench.protocols import violation_after
+from lerobot_ragdiff.bench.report import markdown_tables, summarise
+from lerobot_ragdiff.bench.tasks import BUDGETS, parse_modes, parse_tasks
+from lerobot_ragdiff.evaluation import EpisodeResult
+from lerobot_ragdiff.preference_codecs import decode_caregiving
+from lerobot_ragdiff.preferences import Preference
+
+
+def test_task_and_mode_names_are_checked():
+    assert parse_tasks("BedBathing,pusht_constrained") == ("BedBathing-v0", "pusht_constrained")
+    assert len(parse_tasks("all")) == 6
+    with pytest.raises(ValueError, match="Unknown benchmark task 'Cooking'"):
+        parse_tasks("BedBathing,Cooking")
+    with pytest.raises(ValueError, match="Unknown sampler mode"):
+        parse_modes("dp,ragdif")
+
+
+@pytest.mark.parametrize("flag, message", [
+    ("--budget=huge", "budget"), ("--tasks=Cooking", "Cooking"), ("--protocols=q3", "q3"),
+    ("--checkpoint=/nonexistent", "one task"), ("--tasks=Serving --checkpoint=/nonexistent", "does not exist"),
+])
+def test_bench_cli_rejects_bad_flags(flag, message, tmp_path):
+    import subprocess
+
+    proc = subprocess.run([str(VENV_BIN / "lerobot-ragdiff-bench"), *flag.split(), f"--output_dir={tmp_path}"],
+                          capture_output=True, text=True, cwd=tmp_path, env=dict(os.environ, HF_HUB_OFFLINE="1"))
+    assert proc.returncode != 0
+    assert message in proc.stderr
+    assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def _episode(success, force, afford, max_progress=0.0, **extra):
+    return {"seed": 0, "success": success, "steps": 10, "force_violation_rate": force,
+            "afford_violation_rate": afford, "progress": 0.0, "max_progress": max_progress} | extra
+
+
+def test_report_arithmetic_and_table_layout():
+    q1 = {"task": "pusht_constrained", "protocol": "q1", "mode": "dp",
+          "episodes": [_episode(False, 0.2, 0.1, 0.9), _episode(True, 0.4, 0.3, 0.96)]}
+    s = summarise(q1)
+    assert s["success"]["mean"] == pytest.approx(0.93)  # PushT: max coverage, not the >0.95 flag
+    assert s["success_coverage_gt_0.95"]["mean"] == 0.5
+    assert s["force_violation_rate"] == {"mean": pytest.approx(0.3), "std": pytest.approx(0.1), "n": 2}
+    q2 = {"task": "BedBathing-v0", "protocol": "q2", "mode": "ragdiff",
+          "episodes": [_episode(True, 0, 0, trial=t, violation_after_change=v) for t, v in ((1, 0.5), (2, 0.25), (3, 0.0))]}
+    s2 = summarise(q2)
+    assert [s2[f"trial{k}"]["violation_after_change"]["mean"] for k in (1, 2, 3)] == [0.5, 0.25, 0.0]
+    table = markdown_tables([q1, q2], BUDGETS["smoke"])
+    assert "| DP | 0.93 ± 0.03 | 0.30 ± 0.10 | 0.20 ± 0.10 |" in table
+    assert "| RAG-Diff | 0.50 ± 0.00 | 0.25 ± 0.00 | 0.00 ± 0.00 |" in table
+
+
+def test_violation_after_counts_contact_steps_from_the_change():
+    r = EpisodeResult(seed=0, success=False, steps=6, force_violation_rate=0, afford_violation_rate=0, progress=0,
+                      forces=[9, 9, 0, 6, 4, 0], force_thresholds=[10, 10, 5, 5, 5, 5])
+    assert violation_after(r, 2) == 0.5  # steps 3 and 4 touch; step 3 is over the new limit
+    assert violation_after(r, 5) == 0.0  # no contact at all
+
+
+def test_cell_store_is_atomic_and_reports_corrupt_cells(tmp_path):
+    store = CellStore(tmp_path)
+    cell = {"task": "Serving-v0", "protocol": "q1", "mode": "dp", "episodes": []}
+    path = store.save(cell)
+    assert store.has("Serving-v0", "q1", "dp") and not store.has("Serving-v0", "q1", "ragdiff")
+    assert [p.name for p in path.parent.iterdir()] == ["q1__dp.json"]  # no temp file left behind
+    assert store.cells() == [cell]
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt"):
+        store.cells()
+
+
+def test_caregiving_codec_decodes_the_choice():
+    vec = np.zeros(15)
+    vec[0], vec[14] = 1, 1
+    assert decode_caregiving(vec).choice == 1
+    vec[14] = -1
+    assert decode_caregiving(vec).choice is None
+    with pytest.raises(ValueError, match="choice"):
+        Preference(choice=-2)
+    assert Preference.from_dict({"choice": 1}).merged_with(Preference(force_threshold=3)).choice == 1
+
+
+def test_choice_targets_put_the_goal_where_the_chosen_object_is_now():
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
+    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+
+    cfg = RagDiffConfig(
+        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
+        pretrained_backbone_weights=None, crop_shape=None,
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
+                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (6,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    cfg.guidance.choice_targets = {"0": [0, 1, 2], "1": [3, 4, 5]}
+    stats = {"observation.environment_state": {"min": torch.zeros(6), "max": torch.ones(6) * 2},
+             "observation.state": {"min": torch.zeros(3), "max": torch.ones(3)},
+             "action": {"min": torch.zeros(4), "max": torch.ones(4)}}
+    policy = RagDiffPolicy(cfg, dataset_stats=stats)
+    env_state = torch.tensor([[0.2, 0.4, 0.6, 1.0, 1.2, 1.4]])  # physical units
+    window = {"observation.environment_state": (env_state / 2 * 2 - 1)[:, None].repeat(1, 2, 1)}  # MIN_MAX to [-1, 1]
+    remembered = Preference(force_threshold=5, goal=(9, 9, 9), regions=({"kind": "sphere", "center": (9, 9, 9),
+                                                                       "radius": 0.1},), choice=1)
+    [pref] = policy._in_current_scene([remembered], window)
+    assert pref.goal == pytest.approx((1.0, 1.2, 1.4), abs=1e-6)  # the juice box now, not the demo's
+    assert pref.regions == () and pref.force_threshold == 5
+    assert policy._in_current_scene([Preference(force_threshold=5)], window)[0] == Preference(force_threshold=5)
+    cfg.guidance.choice_targets = {"1": [3, 4, 9]}
+    with pytest.raises(ValueError, match="out of range"):
+        policy._in_current_scene([remembered], window)
+
+
+@pytest.mark.slow
+def test_bench_smoke_end_to_end_and_resumable(tmp_path):
+    out = tmp_path / "bench"
+    args = [str(VENV_BIN / "lerobot-ragdiff-bench"), "--budget=smoke", "--tasks=MedicineHandover,DrinkFetching",
+            "--modes=dp,value,ragdiff", f"--output_dir={out}"]
+    proc = run_cli(args, cwd=tmp_path, timeout=900)
+    assert "## Q1: constant preferences" in proc.stdout
+    for name in ("results.json", "table.md", "q1_bars.png", "trajectories_forces.png", "q2_compliance.png",
+                 "language.png", "videos/MedicineHandover_dp_vs_ragdiff.gif", "videos/DrinkFetching_dp_vs_ragdiff.gif"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    results = json.loads((out / "results.json").read_text())
+    cells = {(c["task"], c["protocol"], c["mode"]): c for c in results["cells"]}
+    assert len(cells) == 3 * 3  # Handover: q1 + q2; DrinkFetching: q1 + language; three modes each
+    q2 = cells[("MedicineHandover-v0", "q2", "ragdiff")]
+    assert sorted(e["trial"] for e in q2["episodes"]) == [1, 2, 3]
+    assert all(e["new_limit"] == pytest.approx(0.5 * e["old_limit"]) for e in q2["episodes"])
+    assert all(len(e["forces"]) == e["steps"] for e in q2["episodes"])
+    lang = cells[("DrinkFetching-v0", "language", "ragdiff")]
+    assert all(e["instruction"] and e["drink"] in ("can", "juice_box") for e in lang["episodes"])
+    # Every mode saw the same seeded episodes.
+    assert [e["seed"] for e in cells[("DrinkFetching-v0", "q1", "dp")]["episodes"]] == \
+        [e["seed"] for e in cells[("DrinkFetching-v0", "q1", "ragdiff")]["episodes"]]
+    # A rerun recomputes nothing: the cells and the checkpoint are untouched.
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/cells/*.json")}
+    stamps |= {p: p.stat().st_mtime_ns for p in out.glob("*/train/checkpoints/last/pretrained_model/model.safetensors")}
+    run_cli(args, cwd=tmp_path, timeout=300)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
