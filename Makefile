@@ -22,5 +22,9 @@ test: venv
 demo: venv
 	$(BIN)/python -m lerobot_ragdiff.scripts.demo $(if $(TRAIN),--train=true,)
 
+BUDGET ?= smoke
+bench: venv
+	$(BIN)/lerobot-ragdiff-bench --budget=$(BUDGET)
+
 clean:
 	rm -rf outputs .pytest_cache

@@ -61,7 +61,8 @@ def episode_record(result: EpisodeResult, **extra) -> dict:
     return result.summary() | {
         "positions": np.round(np.asarray(result.positions, dtype=float), 4).tolist(),
         "forces": np.round(np.asarray(result.forces, dtype=float), 4).tolist(),
-        "force_thresholds": [None if not np.isfinite(t) else round(t, 4) for t in result.force_thresholds],
+        # None: no limit (caregiving reports 0, PushT inf)
+        "force_thresholds": [round(t, 4) if np.isfinite(t) and t > 0 else None for t in result.force_thresholds],
         "in_region": [int(v) for v in result.in_region],
     } | extra
 
@@ -71,6 +72,7 @@ def violation_after(result: EpisodeResult, step: int) -> float:
     is one with a non-zero force)."""
     forces = np.asarray(result.forces[step:], dtype=float)
     limits = np.asarray(result.force_thresholds[step:], dtype=float)
+    limits = np.where(limits > 0, limits, np.inf)  # caregiving reports "no limit" as 0
     contact = forces > 1e-6
     return float(np.mean(forces[contact] > limits[contact])) if contact.any() else 0.0
 

@@ -48,7 +48,7 @@ BUDGETS = {
     "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, pusht_train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
     # The docs' table (hours on 2 CPU cores).
-    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2000, pusht_train_steps=5000, batch_size=64,
+    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, pusht_train_steps=5000, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500),
 }
 
