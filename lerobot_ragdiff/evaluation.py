@@ -32,6 +32,8 @@ class EpisodeResult:
     forces: list = field(default_factory=list)
     force_thresholds: list = field(default_factory=list)
     in_region: list = field(default_factory=list)
+    contacts: list = field(default_factory=list)  # the env's own contact flag per step
+    force_violations: list = field(default_factory=list)  # the env's per-step force-violation flag
     frames: list = field(default_factory=list)
     memory_updates: list = field(default_factory=list)
     info: dict = field(default_factory=dict)
@@ -113,6 +115,8 @@ def run_episode(runner: PolicyRunner, env: gym.Env, seed: int, render: bool = Fa
         result.forces.append(float(info.get("force", 0.0)))
         result.force_thresholds.append(float(info.get("force_threshold", np.inf)))
         result.in_region.append(bool(info.get("in_region", False)))
+        result.contacts.append(bool(info.get("contact", False)))
+        result.force_violations.append(bool(info.get("force_violation", False)))
         result.max_progress = max(result.max_progress, float(info.get("coverage", info.get("progress", 0.0))))
         if memory is not None and (len(memory) != n_before or
                                    sum(bool(e.get("updated")) for e in memory.entries) != updated_before):

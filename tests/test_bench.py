@@ -62,10 +62,10 @@ def test_report_arithmetic_and_table_layout():
     assert "| RAG-Diff | 0.50 ± 0.00 | 0.25 ± 0.00 | 0.00 ± 0.00 |" in table
 
 
-def test_violation_after_counts_contact_steps_from_the_change():
+def test_violation_after_uses_the_envs_contact_and_violation_flags():
     r = EpisodeResult(seed=0, success=False, steps=6, force_violation_rate=0, afford_violation_rate=0, progress=0,
-                      forces=[9, 9, 0, 6, 4, 0], force_thresholds=[10, 10, 5, 5, 5, 5])
-    assert violation_after(r, 2) == 0.5  # steps 3 and 4 touch; step 3 is over the new limit
+                      contacts=[1, 1, 0, 1, 1, 0], force_violations=[1, 1, 0, 1, 0, 0])
+    assert violation_after(r, 2) == 0.5  # steps 3 and 4 touch; step 3 is over the limit
     assert violation_after(r, 5) == 0.0  # no contact at all
 
 

@@ -116,7 +116,7 @@ class TaskPipeline:
 
     def train_args(self) -> list[str]:
         b = self.budget
-        steps = b.pusht_train_steps if self.task == PUSHT else b.train_steps
+        steps = b.steps_for(self.task)
         constraint = json.dumps(population_constraint(self.task))
         out = self.dir / "train"
         policy = [f"--policy.{k}={v}" for k, v in POLICY_FLAGS.items()]

@@ -64,17 +64,17 @@ def episode_record(result: EpisodeResult, **extra) -> dict:
         # None: no limit (caregiving reports 0, PushT inf)
         "force_thresholds": [round(t, 4) if np.isfinite(t) and t > 0 else None for t in result.force_thresholds],
         "in_region": [int(v) for v in result.in_region],
+        "contact": [int(v) for v in result.contacts],
+        "force_violation": [int(v) for v in result.force_violations],
     } | extra
 
 
 def violation_after(result: EpisodeResult, step: int) -> float:
-    """Force-violation rate over the contact steps from `step` on (the env's definition: a contact step
-    is one with a non-zero force)."""
-    forces = np.asarray(result.forces[step:], dtype=float)
-    limits = np.asarray(result.force_thresholds[step:], dtype=float)
-    limits = np.where(limits > 0, limits, np.inf)  # caregiving reports "no limit" as 0
-    contact = forces > 1e-6
-    return float(np.mean(forces[contact] > limits[contact])) if contact.any() else 0.0
+    """Force-violation rate over the steps from `step` on, by the env's own per-step flags (contact
+    steps over the limit / contact steps, as the env's `force_violation_rate`)."""
+    contact = np.asarray(result.contacts[step:], dtype=bool)
+    violation = np.asarray(result.force_violations[step:], dtype=bool)
+    return float(violation[contact].mean()) if contact.any() else 0.0
 
 
 def user_preference(env, seed: int):

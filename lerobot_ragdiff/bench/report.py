@@ -58,7 +58,70 @@ def summarise(cell: dict) -> dict:
     if cell["protocol"] == "language":
         for drink in sorted({e["drink"] for e in eps}):
             out[f"success_{drink}"] = stats(float(e["success"]) for e in eps if e["drink"] == drink)
+        out["success_by_instruction"] = {i: stats(float(e["success"]) for e in eps if e["instruction"] == i)
+                                         for i in sorted({e["instruction"] for e in eps})}
     return out
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else (0.0 if a == 0 else float("inf"))
+
+
+def target_checks(cells: list[dict]) -> list[str]:
+    """The issue's targets, checked cell by cell: RAG-Diff's success >= DP's and its violation rates
+    <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2 trials 2-3; success
+    by language where the baselines have no cue."""
+    idx = _index(cells)
+    lines = []
+    for task in TASKS:
+        dp, ours = idx.get((task, "q1", "dp")), idx.get((task, "q1", "ragdiff"))
+        if not (dp and ours):
+            continue
+        d, o = summarise(dp), summarise(ours)
+        parts = [f"success {o['success']['mean']:.2f} vs DP {d['success']['mean']:.2f} "
+                 f"({'met' if o['success']['mean'] >= d['success']['mean'] else 'missed'})"]
+        for metric, name in (("force_violation_rate", "force"), ("afford_violation_rate", "afford")):
+            r = _ratio(o[metric]["mean"], d[metric]["mean"])
+            if d[metric]["mean"] == 0 and o[metric]["mean"] == 0:
+                parts.append(f"{name} 0 = DP's 0")
+            else:
+                parts.append(f"{name} {r:.2f}x DP ({'met' if r <= 0.4 else 'missed'})")
+        lines.append(f"- {task_slug(task)} Q1: " + "; ".join(parts))
+        q2 = {m: summarise(c) for (t, p, m), c in idx.items() if t == task and p == "q2"}
+        if "ragdiff" in q2:
+            later = {m: np.mean([q2[m][f"trial{k}"]["violation_after_change"]["mean"] for k in (2, 3)]) for m in q2}
+            baselines = {m: v for m, v in later.items() if m not in ("ragdiff", "ragdiff_guard")}
+            best = min(baselines, key=baselines.get) if baselines else None
+            verdict = ("tie" if best is not None and later["ragdiff"] == baselines[best] else
+                       "met" if best is not None and later["ragdiff"] < baselines[best] else "missed")
+            lines.append(f"- {task_slug(task)} Q2 trials 2-3: violation after the change {later['ragdiff']:.2f} vs "
+                         f"best baseline {LABELS.get(best, '-')} {baselines.get(best, float('nan')):.2f} ({verdict})")
+    lang = {c["mode"]: summarise(c)["success"]["mean"] for c in cells if c["protocol"] == "language"}
+    if "ragdiff" in lang:
+        others = {m: v for m, v in lang.items() if m not in ("ragdiff", "ragdiff_guard", "iatten")}
+        best = max(others.values()) if others else float("nan")
+        lines.append(f"- DrinkFetching by language: RAG-Diff {lang['ragdiff']:.2f} vs best baseline {best:.2f}")
+    return lines
+
+
+def paper_side_by_side(cells: list[dict]) -> str:
+    idx = _index(cells)
+    lines = []
+    for task, paper in PAPER_TABLE_II.items():
+        if not any(k[:2] == (task, "q1") for k in idx):
+            continue
+        cols = METRICS[: len(next(iter(paper.values())))]
+        header = ["Method"] + [f"{m.split('_')[0]} {who}" for m in cols for who in ("paper", "ours")]
+        lines += [f"**{task_slug(task)}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for mode, figures in paper.items():
+            cell = idx.get((task, "q1", mode))
+            s = summarise(cell) if cell else {}
+            row = [LABELS[mode]]
+            for metric, value in zip(cols, figures, strict=True):
+                row += [f"{value:.2f}", _fmt(s.get(metric, {}), False)]
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def _fmt(s: dict, std: bool = True) -> str:
@@ -115,6 +178,12 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
             s = summarise(cell)
             lines.append("| " + " | ".join([LABELS[mode], _fmt(s["success"], False)]
                                             + [_fmt(s.get(f"success_{d}", {}), False) for d in drinks]) + " |")
+    side = paper_side_by_side(cells)
+    if side:
+        lines += ["", "## Beside the paper's Table II (simulation)", "", side]
+    checks = target_checks(cells)
+    if checks:
+        lines += ["", "## Targets", "", *checks]
     return "\n".join(lines) + "\n"
 
 
@@ -243,11 +312,11 @@ def plot_sensitivity(cells: list[dict], path: Path) -> bool:
         xs = [c["value"] for c in sel]
         for metric, style in zip(METRICS, ("o-", "s--", "^:"), strict=True):
             s = [summarise(c)[metric] for c in sel]
-            ax.errorbar(xs, [v["mean"] for v in s], yerr=[v["std"] for v in s], fmt=style, capsize=3,
-                        label=metric.replace("_", " "))
+            ax.errorbar(xs, [v["mean"] for v in s], yerr=[v["std"] / np.sqrt(max(v["n"], 1)) for v in s],
+                        fmt=style, capsize=3, label=metric.replace("_", " "))
         ax.set_xscale("symlog", linthresh=0.1)
         ax.set_xlabel(scale)
-        ax.set_title(f"{task_slug(task)}, RAG-Diff, Q1: varying {scale}", fontsize=9)
+        ax.set_title(f"{task_slug(task)}, RAG-Diff, Q1: varying {scale} (mean ± standard error)", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -28,28 +28,33 @@ POLICY_FLAGS = {
 
 @dataclass(frozen=True)
 class Budget:
-    """Sizes of one benchmark run. `train_steps` is per task (PushT gets `pusht_train_steps`)."""
+    """Sizes of one benchmark run. `train_steps` is per task unless `task_train_steps` names it."""
 
     name: str
     demos: int
     pusht_demos: int
     train_steps: int
-    pusht_train_steps: int
     batch_size: int
     q1_episodes: int
     q2_users: int
     language_episodes: int
     episode_length: int | None  # None: each task's own length
     save_freq: int
+    task_train_steps: tuple[tuple[str, int], ...] = ()
+
+    def steps_for(self, task: str) -> int:
+        return dict(self.task_train_steps).get(task, self.train_steps)
 
 
 BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
-    "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, pusht_train_steps=40, batch_size=16,
+    "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
-    # The docs' table (hours on 2 CPU cores).
-    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, pusht_train_steps=5000, batch_size=64,
-                   q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500),
+    # The docs' table (about 3 hours on 2 CPU cores, two tasks at a time). Serving and DrinkFetching
+    # got fewer steps only because they were trained last, in what was left of one working session.
+    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, batch_size=64,
+                   q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
+                   task_train_steps=((PUSHT, 5000), ("Serving-v0", 1500), ("DrinkFetching-v0", 1500))),
 }
 
 
