@@ -364,8 +364,16 @@ def write_report(store: CellStore, out: Path, budget: Budget) -> list[Path]:
     return written
 
 
+def _label(frame: np.ndarray, text: str) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    image = Image.fromarray(frame)
+    ImageDraw.Draw(image).text((6, 4), text, fill=(0, 0, 0))
+    return np.asarray(image)
+
+
 def render_video(task: str, checkpoint: Path, memory_root: Path, budget: Budget, out: Path) -> Path | None:
-    """DP and RAG-Diff side by side on the first Q1 episode of `task`, as a GIF."""
+    """DP (left) and RAG-Diff (right) side by side on the first Q1 episode of `task`, as a GIF."""
     import imageio.v2 as imageio
 
     from ..evaluation import make_env, run_episode
@@ -382,7 +390,7 @@ def render_video(task: str, checkpoint: Path, memory_root: Path, budget: Budget,
         frames[mode] = run_episode(runner, env, Q1_SEED, render=True).frames
         env.close()
     n = max(len(f) for f in frames.values())
-    pad = {m: f + [f[-1]] * (n - len(f)) for m, f in frames.items()}
+    pad = {m: [_label(x, LABELS[m]) for x in f + [f[-1]] * (n - len(f))] for m, f in frames.items()}
     imageio.mimsave(path, [np.concatenate([a, b], axis=1) for a, b in zip(pad["dp"], pad["ragdiff"])][::2],
                     duration=0.1)
     return path
