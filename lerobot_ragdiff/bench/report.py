@@ -178,6 +178,13 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
             s = summarise(cell)
             lines.append("| " + " | ".join([LABELS[mode], _fmt(s["success"], False)]
                                             + [_fmt(s.get(f"success_{d}", {}), False) for d in drinks]) + " |")
+    sens = sorted((c for c in cells if c["protocol"] == "sensitivity"), key=lambda c: (c["scale"], c["value"]))
+    if sens:
+        lines += ["", f"## Sensitivity of RAG-Diff ({task_slug(sens[0]['task'])}, Q1)", "",
+                  "| scale | value | success | force | afford |", "|---|---|---|---|---|"]
+        for c in sens:
+            s = summarise(c)
+            lines.append(f"| {c['scale']} | {c['value']:g} | " + " | ".join(_fmt(s[m]) for m in METRICS) + " |")
     side = paper_side_by_side(cells)
     if side:
         lines += ["", "## Beside the paper's Table II (simulation)", "", side]

@@ -50,11 +50,13 @@ BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
-    # The docs' table (about 3 hours on 2 CPU cores, two tasks at a time). Serving and DrinkFetching
-    # got fewer steps only because they were trained last, in what was left of one working session.
+    # The docs' table (about 3 hours on 2 CPU cores, two tasks at a time). ShelfCleaning, Serving and
+    # DrinkFetching got fewer steps only because they were trained last, in what was left of one
+    # working session.
     "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
-                   task_train_steps=((PUSHT, 5000), ("Serving-v0", 1500), ("DrinkFetching-v0", 1500))),
+                   task_train_steps=((PUSHT, 5000), ("ShelfCleaning-v0", 1500), ("Serving-v0", 1500),
+                                     ("DrinkFetching-v0", 1500))),
 }
 
 
