@@ -11,7 +11,7 @@ import torch
 from conftest import VENV_BIN, run_cli
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
-from lerobot_ragdiff.bench.report import markdown_tables, summarise
+from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise
 from lerobot_ragdiff.bench.tasks import BUDGETS, parse_modes, parse_tasks
 from lerobot_ragdiff.evaluation import EpisodeResult
 from lerobot_ragdiff.preference_codecs import decode_caregiving
@@ -46,7 +46,7 @@ def _episode(success, force, afford, max_progress=0.0, **extra):
             "afford_violation_rate": afford, "progress": 0.0, "max_progress": max_progress} | extra
 
 
-def test_report_arithmetic_and_table_layout():
+def test_report_arithmetic_and_table_layout(tmp_path):
     q1 = {"task": "pusht_constrained", "protocol": "q1", "mode": "dp",
           "episodes": [_episode(False, 0.2, 0.1, 0.9), _episode(True, 0.4, 0.3, 0.96)]}
     s = summarise(q1)
@@ -57,9 +57,18 @@ def test_report_arithmetic_and_table_layout():
           "episodes": [_episode(True, 0, 0, trial=t, violation_after_change=v) for t, v in ((1, 0.5), (2, 0.25), (3, 0.0))]}
     s2 = summarise(q2)
     assert [s2[f"trial{k}"]["violation_after_change"]["mean"] for k in (1, 2, 3)] == [0.5, 0.25, 0.0]
-    table = markdown_tables([q1, q2], BUDGETS["smoke"])
+    lang = {"task": "DrinkFetching-v0", "protocol": "language", "mode": "ragdiff",
+            "episodes": [_episode(ok, 0, 0, instruction=i, drink=d) for ok, i, d in
+                         ((True, "Bring me the can.", "can"), (False, "Bring me the can.", "can"),
+                          (True, "Juice, please.", "juice_box"))]}
+    s3 = summarise(lang)
+    assert s3["success_can"]["mean"] == 0.5 and s3["success_juice_box"]["mean"] == 1.0
+    assert s3["success_by_instruction"]["Bring me the can."]["n"] == 2
+    table = markdown_tables([q1, q2, lang], BUDGETS["smoke"])
     assert "| DP | 0.93 ± 0.03 | 0.30 ± 0.10 | 0.20 ± 0.10 |" in table
     assert "| RAG-Diff | 0.50 ± 0.00 | 0.25 ± 0.00 | 0.00 ± 0.00 |" in table
+    assert "| RAG-Diff | 0.67 | 0.50 | 1.00 |" in table  # language: all, can, juice box
+    assert plot_language([lang], tmp_path / "language.png") and plot_q2([q2], tmp_path / "q2.png")
 
 
 def test_violation_after_uses_the_envs_contact_and_violation_flags():

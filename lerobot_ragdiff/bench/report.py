@@ -333,11 +333,12 @@ def plot_sensitivity(cells: list[dict], path: Path) -> bool:
 
 def plot_language(cells: list[dict], path: Path) -> bool:
     plt = _plt()
-    lang = {c["mode"]: summarise(c) for c in cells if c["protocol"] == "language"}
-    if not lang:
+    lang_cells = [c for c in cells if c["protocol"] == "language"]
+    if not lang_cells:
         return False
+    lang = {c["mode"]: summarise(c) for c in lang_cells}
     modes = [m for m in MODES if m in lang]
-    drinks = sorted(k.removeprefix("success_") for k in lang[modes[0]] if k.startswith("success_"))
+    drinks = sorted({e["drink"] for c in lang_cells for e in c["episodes"]})
     fig, ax = plt.subplots(figsize=(8, 3.4))
     width = 0.8 / max(1, len(drinks))
     for j, drink in enumerate(drinks):
