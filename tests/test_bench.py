@@ -143,7 +143,7 @@ def test_bench_smoke_end_to_end_and_resumable(tmp_path):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     results = json.loads((out / "results.json").read_text())
     cells = {(c["task"], c["protocol"], c["mode"]): c for c in results["cells"]}
-    assert len(cells) == 3 * 3  # Handover: q1 + q2; DrinkFetching: q1 + language; three modes each
+    assert len(cells) == 2 * 2 * 3  # Handover: q1 + q2; DrinkFetching: q1 + language; three modes each
     q2 = cells[("MedicineHandover-v0", "q2", "ragdiff")]
     assert sorted(e["trial"] for e in q2["episodes"]) == [1, 2, 3]
     assert all(e["new_limit"] == pytest.approx(0.5 * e["old_limit"]) for e in q2["episodes"])
