@@ -98,6 +98,8 @@ class GuidanceConfig:
                     any(isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in dims):
                 raise ValueError("`guidance.choice_targets` maps a choice (a non-negative integer) to a non-empty "
                                  f"list of environment-state indices. Got {choice!r}: {dims!r}.")
+        if self.choice_targets:  # JSON keys are strings; so are Python callers' after this
+            self.choice_targets = {str(k): list(v) for k, v in self.choice_targets.items()}
         from .preferences import Preference
 
         for name in ("train_constraint", "preference"):

@@ -107,7 +107,8 @@ class Preference:
         if self.instruction is not None and not isinstance(self.instruction, str):
             raise ValueError(f"instruction must be a string, got {self.instruction!r}")
         if self.choice is not None:
-            if isinstance(self.choice, bool) or not float(self.choice).is_integer() or self.choice < 0:
+            if isinstance(self.choice, bool) or not isinstance(self.choice, (int, float)) \
+                    or not float(self.choice).is_integer() or self.choice < 0:
                 raise ValueError(f"choice must be a non-negative integer, got {self.choice!r}")
             object.__setattr__(self, "choice", int(self.choice))
 

@@ -96,8 +96,9 @@ def test_caregiving_codec_decodes_the_choice():
     assert decode_caregiving(vec).choice == 1
     vec[14] = -1
     assert decode_caregiving(vec).choice is None
-    with pytest.raises(ValueError, match="choice"):
-        Preference(choice=-2)
+    for bad in (-2, 1.5, "1", True, float("nan")):
+        with pytest.raises(ValueError, match="choice"):
+            Preference(choice=bad)
     assert Preference.from_dict({"choice": 1}).merged_with(Preference(force_threshold=3)).choice == 1
 
 
@@ -113,7 +114,13 @@ def test_choice_targets_put_the_goal_where_the_chosen_object_is_now():
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
                         "observation.environment_state": PolicyFeature(FeatureType.ENV, (6,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
-    cfg.guidance.choice_targets = {"0": [0, 1, 2], "1": [3, 4, 5]}
+    cfg.guidance.choice_targets = {0: [0, 1, 2], 1: (3, 4, 5)}  # Python keys; the CLI's JSON gives strings
+    cfg.guidance.validate()
+    assert cfg.guidance.choice_targets == {"0": [0, 1, 2], "1": [3, 4, 5]}
+    bad = RagDiffConfig().guidance
+    bad.choice_targets = {"x": [0]}
+    with pytest.raises(ValueError, match="choice_targets"):
+        bad.validate()
     stats = {"observation.environment_state": {"min": torch.zeros(6), "max": torch.ones(6) * 2},
              "observation.state": {"min": torch.zeros(3), "max": torch.ones(3)},
              "action": {"min": torch.zeros(4), "max": torch.ones(4)}}

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .cells import CellStore
-from .protocols import Q1_SEED, TRIALS, _episode_length, _runner, load_memory, user_preference
+from .protocols import Q1_SEED, TRIALS, _episode_length, _runner, user_preference
 from .tasks import MODES, PUSHT, TASKS, Budget, make_env_config, task_slug
 
 LABELS = {"dp": "DP", "cg": "CG-DP", "sr": "SR", "iatten": "I-Atten", "value": "V-DP", "ragdiff": "RAG-Diff",

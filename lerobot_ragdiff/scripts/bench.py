@@ -137,9 +137,11 @@ def bench(cfg: BenchConfig):
 
 
 def main():
+    from lerobot_ragdiff.bench.pipeline import StageError
+
     try:
         bench()
-    except ValueError as err:  # bad flags: a one-line error naming the problem
+    except (ValueError, StageError) as err:  # bad flags, a failed stage: one line naming the problem (and log)
         sys.exit(f"lerobot-ragdiff-bench: error: {err}")
 
 
