@@ -10,7 +10,6 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from .protocols import Q1_SEED, episode_record
 from .tasks import Budget, task_slug
 
 # The guidance-scale sweep: one scale varies, the other stays at the checkpoint's default.
@@ -59,21 +58,11 @@ class SensitivityCell:
         return f"{self.scale}={self.value:g}"
 
     def run(self, checkpoint: Path, memory_root: Path, budget: Budget, progress=None) -> dict:
-        from ..evaluation import make_env, run_episode
-        from .protocols import _episode_length, _runner, load_memory
-        from .tasks import make_env_config
+        from .protocols import run_q1
 
         start = time.time()
-        env_cfg = make_env_config(self.task, **_episode_length(self.task, budget))
-        env = make_env(env_cfg)
-        runner = _runner(checkpoint, env_cfg, "ragdiff", None, **{f"guidance.{self.scale}": self.value})
-        episodes = []
-        for i in range(budget.q1_episodes):
-            runner.policy.attach_memory(load_memory(memory_root))
-            episodes.append(episode_record(run_episode(runner, env, Q1_SEED + i)))
-            if progress is not None:
-                progress.update(1)
-        env.close()
+        episodes = run_q1(self.task, "ragdiff", checkpoint, memory_root, budget, progress,
+                          **{f"guidance.{self.scale}": self.value})
         return {"task": self.task, "protocol": "sensitivity", "mode": self.name, "scale": self.scale,
                 "value": self.value, "budget": budget.name, "episodes": episodes, "seconds": time.time() - start}
 

@@ -41,15 +41,10 @@ def population_constraint(task: str, n_users: int = 20) -> dict:
     adapt at run time, paper §V-D). Median force limit over `n_users` simulated users and the region of
     the user whose region lies nearest the mean region (a medoid), so the constraint is a real user's."""
     from ..evaluation import make_env
-    from ..preference_codecs import decode_batch
+    from .protocols import user_preference
 
     env = make_env(make_env_config(task))
-    prefs = []
-    for seed in range(n_users):
-        _, info = env.reset(seed=10_000 + seed)
-        pref = decode_batch(np.asarray(info["user_preference"]))[0]
-        if pref is not None:
-            prefs.append(pref)
+    prefs = [p for p in (user_preference(env, 10_000 + seed) for seed in range(n_users)) if p is not None]
     env.close()
     out: dict = {}
     limits = [p.force_threshold for p in prefs if p.force_threshold and np.isfinite(p.force_threshold)]

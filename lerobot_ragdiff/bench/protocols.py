@@ -82,20 +82,27 @@ def user_preference(env, seed: int):
     return decode_batch(np.asarray(info["user_preference"]))[0]
 
 
-def run_q1(task, mode, checkpoint, memory_root, budget, progress=None) -> list[dict]:
-    env_cfg = make_env_config(task, **_episode_length(task, budget))
-    env = make_env(env_cfg)
-    runner = _runner(checkpoint, env_cfg, mode, None)
+def _episodes(runner, env, mode, memory_root, seeds, progress=None, extra=None) -> list[dict]:
+    """One episode per seed, each memory mode on a fresh copy of the built memory; `extra(env)` adds
+    per-episode fields to the record."""
     episodes = []
-    for i in range(budget.q1_episodes):
-        if mode in MEMORY_MODES:  # a fresh copy of the built memory for every episode
+    for seed in seeds:
+        if mode in MEMORY_MODES:
             runner.policy.attach_memory(load_memory(memory_root))
-        seed = Q1_SEED + i
-        episodes.append(episode_record(run_episode(runner, env, seed)))
+        result = run_episode(runner, env, seed)
+        episodes.append(episode_record(result, **(extra(env) if extra else {})))
         if progress is not None:
             progress.update(1)
     env.close()
     return episodes
+
+
+def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, **overrides) -> list[dict]:
+    """`overrides`: policy config overrides (the sensitivity sweep's scales)."""
+    env_cfg = make_env_config(task, **_episode_length(task, budget))
+    runner = _runner(checkpoint, env_cfg, mode, None, **overrides)
+    seeds = range(Q1_SEED, Q1_SEED + budget.q1_episodes)
+    return _episodes(runner, make_env(env_cfg), mode, memory_root, seeds, progress)
 
 
 def q2_env_configs(task: str, budget: Budget, seed: int) -> tuple[object, object, int, float, float]:
@@ -149,19 +156,13 @@ def run_language(task, mode, checkpoint, memory_root, budget, progress=None) -> 
     if mode in MEMORY_MODES:
         overrides["memory.text_encoder"] = "minilm"  # retrieve by the instruction's text embedding
     runner = _runner(checkpoint, env_cfg, mode, None, **overrides)
-    episodes = []
-    for i in range(budget.language_episodes):
-        if mode in MEMORY_MODES:
-            runner.policy.attach_memory(load_memory(memory_root))
-        seed = LANGUAGE_SEED + i
-        result = run_episode(runner, env, seed)
+
+    def drink(env) -> dict:
         user = env.unwrapped.user
-        episodes.append(episode_record(result, instruction=user.instruction, choice=int(user.choice),
-                                       drink=env.unwrapped.target_drink))
-        if progress is not None:
-            progress.update(1)
-    env.close()
-    return episodes
+        return {"instruction": user.instruction, "choice": int(user.choice), "drink": env.unwrapped.target_drink}
+
+    seeds = range(LANGUAGE_SEED, LANGUAGE_SEED + budget.language_episodes)
+    return _episodes(runner, env, mode, memory_root, seeds, progress, extra=drink)
 
 
 RUNNERS = {"q1": run_q1, "q2": run_q2, "language": run_language}

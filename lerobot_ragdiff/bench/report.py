@@ -203,6 +203,13 @@ def _plt():
     return plt
 
 
+def _save(fig, path: Path, dpi: int = 100) -> None:
+    plt = _plt()
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def plot_q1_bars(cells: list[dict], path: Path) -> None:
     plt = _plt()
     q1 = {(c["task"], c["mode"]): summarise(c) for c in cells if c["protocol"] == "q1"}
@@ -218,9 +225,7 @@ def plot_q1_bars(cells: list[dict], path: Path) -> None:
             ax.set_title(f"{task_slug(task)}: {metric.replace('_', ' ')}", fontsize=9)
             ax.tick_params(axis="x", rotation=40, labelsize=7)
     fig.suptitle("Q1, constant preferences: mean ± std over episodes (grey DP, orange baselines, green ours)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def _draw_regions(ax, regions) -> None:
@@ -275,9 +280,7 @@ def plot_trajectories_and_forces(cells: list[dict], path: Path) -> None:
         ax_force.set_xlabel("step")
         ax_path.legend(fontsize=7)
         ax_force.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=95)
-    plt.close(fig)
+    _save(fig, path, dpi=95)
 
 
 def plot_q2(cells: list[dict], path: Path) -> bool:
@@ -299,9 +302,7 @@ def plot_q2(cells: list[dict], path: Path) -> bool:
         ax.set_ylabel("compliance after the change\n(1 - force-violation rate)", fontsize=8)
     axes[0][0].legend(fontsize=7)
     fig.suptitle("Q2: the user halves their force limit; memory kept across trials")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(fig, path)
     return True
 
 
@@ -325,9 +326,7 @@ def plot_sensitivity(cells: list[dict], path: Path) -> bool:
         ax.set_xlabel(scale)
         ax.set_title(f"{task_slug(task)}, RAG-Diff, Q1: varying {scale} (mean ± standard error)", fontsize=9)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(fig, path)
     return True
 
 
@@ -348,9 +347,7 @@ def plot_language(cells: list[dict], path: Path) -> bool:
     ax.set_ylabel("success")
     ax.set_title("DrinkFetching: guidance by language (nothing stated)")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(fig, path)
     return True
 
 
