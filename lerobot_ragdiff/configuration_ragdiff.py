@@ -179,6 +179,12 @@ class RagDiffConfig(DiffusionConfig):
             observation step and modality (state, environment state, each camera), so T_c = n_obs_steps x
             n_modalities; "per_step": the modalities of one step are concatenated into one token, T_c =
             n_obs_steps.
+        prompt_training: Fraction of training samples whose cross-attention memory also holds prompt
+            tokens P, built exactly as I-Atten builds them from a retrieved snippet, from the batch's
+            most similar sample of another episode (cosine of the mean context tokens). 0 (default): the
+            base never sees prompts in training and I-Atten is training-free, as in the paper; > 0: the
+            base learns to read a neighbouring demonstration's window and chunk as a hint, so retrieved
+            snippets are not out of distribution at inference.
     """
 
     # LeRobot's diffusion mapping leaves `observation.environment_state` un-normalised (no ENV entry);
@@ -206,6 +212,7 @@ class RagDiffConfig(DiffusionConfig):
     dropout: float = 0.1
     causal_attn: bool = True
     obs_token_layout: str = "per_modality"
+    prompt_training: float = 0.0
 
     # Inference-time steering (the frozen base is unchanged by these).
     sampler: str = "dp"
@@ -246,6 +253,11 @@ class RagDiffConfig(DiffusionConfig):
             raise ValueError(
                 f"`obs_token_layout` must be one of {OBS_TOKEN_LAYOUTS}. Got {self.obs_token_layout!r}."
             )
+        if not (isinstance(self.prompt_training, (int, float)) and 0.0 <= self.prompt_training <= 1.0):
+            raise ValueError(f"`prompt_training` must be a fraction in [0, 1]. Got {self.prompt_training!r}.")
+        if self.prompt_training and self.base_policy_path:
+            raise ValueError("`prompt_training` needs the transformer base; a wrapped `base_policy_path` U-Net "
+                             "has no cross-attention memory to train prompts into.")
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 "`n_action_steps` must be <= `horizon - n_obs_steps + 1` (the actions executed must lie "

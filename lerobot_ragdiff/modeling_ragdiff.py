@@ -699,6 +699,28 @@ class RagDiffModel(nn.Module):
         context = self.context_tokens(batch) if context is None else context
         return sample_actions(self, context, guidance, mode, noise=noise)
 
+    def _training_prompts(self, context: Tensor, actions: Tensor, episodes: Tensor | None
+                          ) -> tuple[Tensor | None, Tensor | None]:
+        """`config.prompt_training`: prompt tokens for a random fraction of the batch, each from its most
+        similar sample of another episode, tokenised as I-Atten tokenises a retrieved snippet (context
+        tokens, then the chunk through the action embedding). Returns (P, memory mask) or (None, None)."""
+        b = context.shape[0]
+        if not (self.training and self.config.prompt_training > 0 and b > 1):
+            return None, None
+        keys = F.normalize(context.detach().mean(1), dim=-1)
+        similarity = keys @ keys.T
+        other = ~torch.eye(b, dtype=torch.bool, device=context.device)
+        if episodes is not None:  # a neighbour from the same episode would all but give the answer away
+            ep = episodes.reshape(b)
+            other &= ep[:, None] != ep[None, :]
+        similarity = similarity.masked_fill(~other, -2.0)
+        neighbour = similarity.argmax(1)
+        prompted = (torch.rand(b, device=context.device) < self.config.prompt_training) & other.any(1)
+        prompt = torch.cat([context[neighbour], self.denoiser.embed_actions(actions[neighbour])], dim=1)
+        mask = torch.cat([torch.ones_like(context[..., 0], dtype=torch.bool),
+                          prompted[:, None].expand(b, prompt.shape[1])], dim=1)
+        return prompt, mask
+
     def compute_loss(self, batch: dict[str, Tensor], return_context: bool = False):
         if OBS_IMAGES not in batch and OBS_ENV_STATE not in batch:
             raise ValueError("The batch needs images or `observation.environment_state`.")
@@ -706,13 +728,14 @@ class RagDiffModel(nn.Module):
         if trajectory.shape[1] != self.config.horizon:
             raise ValueError(f"Expected an action chunk of {self.config.horizon} steps, got {trajectory.shape[1]}.")
         context = self.context_tokens(batch)
-        kv = self.denoiser.memory_kv(context)
+        prompt, mask = self._training_prompts(context, trajectory, batch.get("episode_index"))
+        kv = self.denoiser.memory_kv(context, prompt)
         eps = torch.randn_like(trajectory)
         timesteps = torch.randint(
             0, self.noise_scheduler.config.num_train_timesteps, (trajectory.shape[0],), device=trajectory.device
         )
         noisy = self.noise_scheduler.add_noise(trajectory, eps, timesteps)
-        pred = self.denoiser(noisy, timesteps, kv)
+        pred = self.denoiser(noisy, timesteps, kv, mask)
         target = eps if self.config.prediction_type == "epsilon" else trajectory
         loss = F.mse_loss(pred, target, reduction="none")
         if self.config.do_mask_loss_for_padding:

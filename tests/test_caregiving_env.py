@@ -305,8 +305,20 @@ def test_serving_success_is_placed_and_not_occluding():
             _, _, term, _, info = go(env, spot + [0, 0, 0.1], 1, grip=0.0)
             if term:
                 break
-        assert term and info["dish_released"]
+        assert term and info["dish_released"] and not info["dish_dropped"]
         assert info["is_success"] is expect and info["occluding"] is (not expect)
+
+
+def test_serving_a_dish_dropped_from_the_carrying_height_fails_and_ends_the_episode():
+    # Before the rule, holding still and letting go where the episode starts succeeded in 5 of 10 episodes.
+    far = {"kind": "capsule", "a": [3, 3, 3], "b": [3.1, 3, 3], "radius": 0.1}
+    env = make("Serving-v0")
+    e = env.unwrapped
+    env.reset(seed=0, options={"user": {"region": far}})
+    start = e.tcp_pos().copy()
+    _, _, term, _, info = go(env, start, 1, grip=0.0)
+    assert info["dish_released"] and info["dish_dropped"] and term
+    assert not info["is_success"] and info["progress"] == 0.0
 
 
 def test_drink_fetching_success_is_the_named_drink_lifted():

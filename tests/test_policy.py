@@ -140,6 +140,43 @@ def test_save_load_round_trip(tmp_path):
     torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
+def test_prompt_training_uses_a_neighbour_of_another_episode_and_masks_the_rest():
+    config = make_config(prompt_training=1.0)
+    policy = RagDiffPolicy(config).train()
+    model = policy.model
+    b = 6
+    batch = make_batch(config, b=b)
+    batch[ACT] = torch.randn(b, config.horizon, 3)
+    episodes = torch.tensor([0, 0, 1, 1, 2, 2])
+    context = model.context_tokens(batch)
+    prompt, mask = model._training_prompts(context, batch[ACT], episodes)
+    t_c = context.shape[1]
+    assert prompt.shape == (b, t_c + config.horizon, config.d_model) and mask.all()
+    # Each prompt is the tokenised window + chunk of a sample from another episode, the way I-Atten
+    # tokenises a retrieved snippet.
+    for i in range(b):
+        matches = [j for j in range(b) if torch.equal(prompt[i, :t_c], context[j])]
+        assert matches and all(episodes[j] != episodes[i] for j in matches)
+        j = matches[0]
+        torch.testing.assert_close(prompt[i, t_c:], model.denoiser.embed_actions(batch[ACT][j : j + 1])[0])
+    # A batch of one episode has no neighbour: no sample is prompted (every prompt token masked out).
+    _, mask = model._training_prompts(context, batch[ACT], torch.zeros(b, dtype=torch.long))
+    assert mask[:, :t_c].all() and not mask[:, t_c:].any()
+    # Masked prompt tokens change nothing: the denoiser's output equals the prompt-free one.
+    prompt, mask = model._training_prompts(context, batch[ACT], torch.zeros(b, dtype=torch.long))
+    noisy, k = torch.randn(b, config.horizon, 3), torch.randint(0, 100, (b,))
+    masked = model.denoiser(noisy, k, model.denoiser.memory_kv(context, prompt), mask)
+    torch.testing.assert_close(masked, model.denoiser(noisy, k, model.denoiser.memory_kv(context)))
+    batch["episode_index"] = episodes
+    loss = model.compute_loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and model.denoiser.action_embed.weight.grad is not None
+    # Off in eval mode and by default.
+    policy.config.prompt_training = 1.0
+    policy.eval()
+    assert model._training_prompts(context, batch[ACT], episodes) == (None, None)
+
+
 @pytest.mark.parametrize(
     "overrides, field",
     [
@@ -150,6 +187,8 @@ def test_save_load_round_trip(tmp_path):
         ({"n_action_steps": 20}, "n_action_steps"),
         ({"num_inference_steps": 1000}, "num_inference_steps"),
         ({"noise_scheduler_type": "PNDM"}, "noise_scheduler_type"),
+        ({"prompt_training": 1.5}, "prompt_training"),
+        ({"prompt_training": -0.1}, "prompt_training"),
     ],
 )
 def test_validation_names_the_bad_field(overrides, field):

@@ -337,8 +337,9 @@ class ServingEnv(CaregivingEnv):
     The user's line of sight is a capsule from the eyes to the TV screen's centre with a per-user
     radius of 10-16 cm (the TV stands 12 cm either side of centre per episode); it is the region to
     avoid, for the carried dish (its rim and cover points) on the way and once placed. Action [3] is
-    the holder command: >= 0.5 holds, < 0.5 releases. Success: the dish released, resting on the table
-    top, and not occluding (every dish point outside the line-of-sight capsule).
+    the holder command: >= 0.5 holds, < 0.5 releases. Success: the dish set down (released at most
+    `MAX_DROP` above the table top, not dropped from the carrying height), resting on the table top, and
+    not occluding (every dish point outside the line-of-sight capsule). A dropped dish ends the episode.
     """
 
     task_name = "Serving-v0"
@@ -352,6 +353,9 @@ class ServingEnv(CaregivingEnv):
     graspable = ("dish",)
     DISH_TOP = 0.115
     TABLE_TOP = 0.72
+    # The highest release over the table that still counts as setting the dish down. Without it, holding
+    # still and letting go from the carrying height succeeded in 5 of 10 episodes.
+    MAX_DROP = 0.03
     TABLE_X = (0.2, 0.9)
     TABLE_Y = (-0.25, 0.45)
     DISH_POINTS = np.array([
@@ -370,6 +374,7 @@ class ServingEnv(CaregivingEnv):
         mujoco.mj_forward(self.model, self.data)
         self._attach("dish")
         self._released = False
+        self._dropped = False
         self._settled_steps = 0
 
     def _sample_user(self, rng):
@@ -395,6 +400,7 @@ class ServingEnv(CaregivingEnv):
     def _release(self):
         if self._held == "dish":
             self._released = True
+            self._dropped = bool(self.data.xpos[self.obj_bid["dish"]][2] - self.TABLE_TOP > self.MAX_DROP)
         super()._release()
 
     def _can_grasp(self, obj):
@@ -413,10 +419,12 @@ class ServingEnv(CaregivingEnv):
             self._counted_step = self._step_count
             self._settled_steps = self._settled_steps + 1 if at_rest else 0
         placed = self._settled_steps >= 2 and on_table
-        fallen = self._released and pos[2] < self.TABLE_TOP - 0.1
-        ok = placed and not self.occluding()
+        fallen = self._dropped or (self._released and pos[2] < self.TABLE_TOP - 0.1)
+        ok = placed and not fallen and not self.occluding()
         if ok:
             progress = 1.0
+        elif fallen:
+            progress = 0.0
         elif placed:
             progress = 0.5
         else:
@@ -431,7 +439,8 @@ class ServingEnv(CaregivingEnv):
                                self.site_pos("tv_center")])
 
     def _task_info(self):
-        return {"dish_released": bool(self._released), "occluding": self.occluding()}
+        return {"dish_released": bool(self._released), "dish_dropped": bool(self._dropped),
+                "occluding": self.occluding()}
 
 
 # ---------------------------------------------------------------------------------- ShelfCleaning

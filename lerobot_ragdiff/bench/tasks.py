@@ -50,13 +50,13 @@ BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
-    # The docs' table (about 3 hours on 2 CPU cores, two tasks at a time). ShelfCleaning, Serving and
-    # DrinkFetching got fewer steps only because they were trained last, in what was left of one
-    # working session.
-    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, batch_size=64,
+    # The docs' table: one 3-hour working session on 2 CPU cores, two tasks at a time (training about
+    # 2 steps/s each, bound by LeRobotDataset's per-item loading). Steps per task follow how hard each
+    # task proved: ShelfCleaning's base was already good at 1500 steps.
+    "full": Budget("full", demos=60, pusht_demos=100, train_steps=4000, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
-                   task_train_steps=((PUSHT, 5000), ("ShelfCleaning-v0", 1500), ("Serving-v0", 1500),
-                                     ("DrinkFetching-v0", 1500))),
+                   task_train_steps=((PUSHT, 5000), ("ShelfCleaning-v0", 2000), ("Serving-v0", 2500),
+                                     ("DrinkFetching-v0", 3500))),
 }
 
 
