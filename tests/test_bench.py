@@ -12,7 +12,8 @@ from conftest import VENV_BIN, run_cli
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise
-from lerobot_ragdiff.bench.tasks import BUDGETS, parse_modes, parse_tasks
+from lerobot_ragdiff.bench.tasks import BUDGETS, GUIDANCE_SCALES, TASKS, guidance_overrides, parse_modes, parse_tasks
+from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
 from lerobot_ragdiff.evaluation import EpisodeResult
 from lerobot_ragdiff.preference_codecs import decode_caregiving
 from lerobot_ragdiff.preferences import Preference
@@ -69,6 +70,14 @@ def test_report_arithmetic_and_table_layout(tmp_path):
     assert "| RAG-Diff | 0.50 ± 0.00 | 0.25 ± 0.00 | 0.00 ± 0.00 |" in table
     assert "| RAG-Diff | 0.67 | 0.50 | 1.00 |" in table  # language: all, can, juice box
     assert plot_language([lang], tmp_path / "language.png") and plot_q2([q2], tmp_path / "q2.png")
+
+
+def test_validated_guidance_scales_are_valid_config_overrides():
+    assert set(GUIDANCE_SCALES) <= set(TASKS)
+    for task, scales in GUIDANCE_SCALES.items():
+        GuidanceConfig(**scales).validate()  # every name is a GuidanceConfig field, every value valid
+        assert guidance_overrides(task) == {f"guidance.{k}": v for k, v in scales.items()}
+    assert guidance_overrides("pusht_constrained") == {} or "pusht_constrained" in GUIDANCE_SCALES
 
 
 def test_violation_after_uses_the_envs_contact_and_violation_flags():

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..evaluation import EpisodeResult, PolicyRunner, make_env, run_episode
 from ..preference_codecs import decode_batch
-from .tasks import LANGUAGE_TASK, MEMORY_MODES, PUSHT, Budget, make_env_config
+from .tasks import LANGUAGE_TASK, MEMORY_MODES, PUSHT, Budget, guidance_overrides, make_env_config
 
 PROTOCOLS = ("q1", "q2", "language")
 Q1_SEED, Q2_SEED, LANGUAGE_SEED = 1000, 2000, 3000
@@ -43,8 +43,10 @@ def _episode_length(task: str, budget: Budget) -> dict:
     return {"episode_length": budget.episode_length} if budget.episode_length else {}
 
 
-def _runner(checkpoint: Path, env_cfg, mode: str, memory_root: Path | None, **overrides) -> PolicyRunner:
-    runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, sampler=mode, **overrides)
+def _runner(task: str, checkpoint: Path, env_cfg, mode: str, memory_root: Path | None, **overrides) -> PolicyRunner:
+    """The checkpoint as sampler `mode`, with the task's validated guidance scales, then `overrides`."""
+    runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, sampler=mode,
+                                          **(guidance_overrides(task) | overrides))
     if mode in MEMORY_MODES and memory_root is not None:
         runner.policy.attach_memory(load_memory(memory_root))
     return runner
@@ -100,7 +102,7 @@ def _episodes(runner, env, mode, memory_root, seeds, progress=None, extra=None) 
 def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, **overrides) -> list[dict]:
     """`overrides`: policy config overrides (the sensitivity sweep's scales)."""
     env_cfg = make_env_config(task, **_episode_length(task, budget))
-    runner = _runner(checkpoint, env_cfg, mode, None, **overrides)
+    runner = _runner(task, checkpoint, env_cfg, mode, None, **overrides)
     seeds = range(Q1_SEED, Q1_SEED + budget.q1_episodes)
     return _episodes(runner, make_env(env_cfg), mode, memory_root, seeds, progress)
 
@@ -137,7 +139,7 @@ def run_q2(task, mode, checkpoint, memory_root, budget, progress=None) -> list[d
         seed = Q2_SEED + u
         stated_cfg, silent_cfg, step, old, new = q2_env_configs(task, budget, seed)
         # top_n=5: a statement overwrites the 5 nearest entries (those above delta) at every chunk.
-        runner = _runner(checkpoint, stated_cfg, mode, memory_root, **{"memory.top_n": 5})
+        runner = _runner(task, checkpoint, stated_cfg, mode, memory_root, **{"memory.top_n": 5})
         for trial in range(1, TRIALS + 1):
             env = make_env(stated_cfg if trial == 1 else silent_cfg)
             result = run_episode(runner, env, seed, noise_seed=seed * 10 + trial)
@@ -155,7 +157,7 @@ def run_language(task, mode, checkpoint, memory_root, budget, progress=None) -> 
     overrides = {"guidance.choice_targets": DRINK_TARGETS}
     if mode in MEMORY_MODES:
         overrides["memory.text_encoder"] = "minilm"  # retrieve by the instruction's text embedding
-    runner = _runner(checkpoint, env_cfg, mode, None, **overrides)
+    runner = _runner(task, checkpoint, env_cfg, mode, None, **overrides)
 
     def drink(env) -> dict:
         user = env.unwrapped.user

@@ -390,7 +390,7 @@ def render_video(task: str, checkpoint: Path, memory_root: Path, budget: Budget,
     env_cfg = make_env_config(task, **_episode_length(task, budget))
     frames = {}
     for mode in ("dp", "ragdiff"):
-        runner = _runner(checkpoint, env_cfg, mode, memory_root)
+        runner = _runner(task, checkpoint, env_cfg, mode, memory_root)
         env = make_env(env_cfg, render=True)
         frames[mode] = run_episode(runner, env, Q1_SEED, render=True).frames
         env.close()

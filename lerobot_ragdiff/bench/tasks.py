@@ -26,6 +26,23 @@ POLICY_FLAGS = {
 }
 
 
+# Guidance scales per task, chosen on validation episodes (env seeds 5000+, never the benchmark's; see
+# docs/benchmarks.md) and applied to every sampler mode. A task not listed keeps the checkpoint's
+# defaults (attn_scale 1, value_scale 0.3).
+GUIDANCE_SCALES: dict[str, dict[str, float]] = {
+    "BedBathing-v0": {"attn_scale": 0.3, "value_scale": 0.1},
+    "ShelfCleaning-v0": {"attn_scale": 0.3, "value_scale": 0.1},
+    # I-Atten raised the afford rate at every scale tried (its careful snippets put the dish where
+    # another episode's line of sight was not); the tool is 12 cm from the dish's rim and top.
+    "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12},
+}
+
+
+def guidance_overrides(task: str) -> dict[str, float]:
+    """`--policy.guidance.*` overrides of `task` as PolicyRunner config overrides."""
+    return {f"guidance.{name}": value for name, value in GUIDANCE_SCALES.get(task, {}).items()}
+
+
 @dataclass(frozen=True)
 class Budget:
     """Sizes of one benchmark run. `train_steps` is per task unless `task_train_steps` names it."""
@@ -50,13 +67,15 @@ BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
-    # The docs' table: one 3-hour working session on 2 CPU cores, two tasks at a time (training about
-    # 2 steps/s each, bound by LeRobotDataset's per-item loading). Steps per task follow how hard each
-    # task proved: ShelfCleaning's base was already good at 1500 steps.
-    "full": Budget("full", demos=60, pusht_demos=100, train_steps=4000, batch_size=64,
+    # The docs' table. Training runs at about 1.5 steps/s per task with two tasks side by side on 2 CPU
+    # cores (LeRobotDataset's per-item loading dominates), so one run of the whole suite does not fit a
+    # working session. The docs' rows come from two runs: ShelfCleaning, Serving and BedBathing were
+    # retrained with these steps on 2026-12-15; PushT, MedicineHandover and DrinkFetching keep the
+    # 2026-12-14 run's steps, which these entries reproduce.
+    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
-                   task_train_steps=((PUSHT, 5000), ("ShelfCleaning-v0", 2000), ("Serving-v0", 2500),
-                                     ("DrinkFetching-v0", 3500))),
+                   task_train_steps=((PUSHT, 5000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),
+                                     ("Serving-v0", 2500), ("DrinkFetching-v0", 1500))),
 }
 
 
