@@ -32,8 +32,8 @@ POLICY_FLAGS = {
 GUIDANCE_SCALES: dict[str, dict[str, float]] = {
     "BedBathing-v0": {"attn_scale": 0.3, "value_scale": 0.1},
     "ShelfCleaning-v0": {"attn_scale": 0.3, "value_scale": 0.1},
-    # I-Atten raised the afford rate at every scale tried (its careful snippets put the dish where
-    # another episode's line of sight was not); the tool is 12 cm from the dish's rim and top.
+    # I-Atten raised the afford rate at every scale tried: a careful snippet puts the dish clear of
+    # another episode's line of sight. Margin: the dish hangs up to about 12 cm from the tool.
     "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12},
 }
 
@@ -68,10 +68,9 @@ BUDGETS = {
     "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
     # The docs' table. Training runs at about 1.5 steps/s per task with two tasks side by side on 2 CPU
-    # cores (LeRobotDataset's per-item loading dominates), so one run of the whole suite does not fit a
-    # working session. The docs' rows come from two runs: ShelfCleaning, Serving and BedBathing were
-    # retrained with these steps on 2026-12-15; PushT, MedicineHandover and DrinkFetching keep the
-    # 2026-12-14 run's steps, which these entries reproduce.
+    # cores (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
+    # session. The docs' figures come from two runs of these entries: the five caregiving tasks from
+    # 2026-12-15, PushT from 2026-12-14.
     "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
                    task_train_steps=((PUSHT, 5000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),

@@ -1,0 +1,71 @@
+"""Guidance-scale tuning on validation episodes: success / force- / afford-violation rates of sampler
+modes of one benchmark checkpoint, on env seeds 5000+ (the benchmark's own episodes use 1000-3011,
+so tuning here never sees them). This is how `GUIDANCE_SCALES` in lerobot_ragdiff/bench/tasks.py
+was chosen.
+
+    .venv/bin/python benchmarks/bench_validation.py --task=ShelfCleaning-v0 \
+        --run=outputs/bench_full --modes=dp,ragdiff --episodes=12 \
+        --overrides='{"guidance.attn_scale": 0.3, "guidance.value_scale": 0.1}'
+
+`--overrides` are policy config overrides applied on top of the task's current GUIDANCE_SCALES (pass
+`--defaults` to start from the checkpoint's own scales instead). Prints one line per mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+
+from lerobot_ragdiff.bench import protocols, tasks  # noqa: E402
+from lerobot_ragdiff.bench.pipeline import TaskPipeline  # noqa: E402
+from lerobot_ragdiff.evaluation import make_env  # noqa: E402
+
+VALIDATION_SEED = 5000
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--run", type=Path, default=Path("outputs/bench_full"),
+                        help="a benchmark output dir holding the task's checkpoint and PrefMem")
+    parser.add_argument("--modes", default="dp,ragdiff")
+    parser.add_argument("--episodes", type=int, default=12)
+    parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
+    parser.add_argument("--defaults", action="store_true", help="ignore the task's GUIDANCE_SCALES")
+    args = parser.parse_args()
+
+    task = tasks.parse_tasks(args.task)[0]
+    modes = tasks.parse_modes(args.modes)
+    overrides = json.loads(args.overrides)
+    if not isinstance(overrides, dict):
+        raise SystemExit(f"--overrides must be a JSON object, got {args.overrides!r}")
+    if args.defaults:
+        tasks.GUIDANCE_SCALES.pop(task, None)
+    pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run)
+    if not pipeline.checkpoint.exists():
+        raise SystemExit(f"No checkpoint for {task} under {args.run} (expected {pipeline.checkpoint})")
+    seeds = range(VALIDATION_SEED, VALIDATION_SEED + args.episodes)
+    for mode in modes:
+        start = time.time()
+        env_cfg = tasks.make_env_config(task)
+        runner = protocols._runner(task, pipeline.checkpoint, env_cfg, mode, None, **overrides)
+        episodes = protocols._episodes(runner, make_env(env_cfg), mode, pipeline.memory_root, seeds)
+        mean = {k: float(np.mean([e[k] for e in episodes]))
+                for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
+        print(f"{task} {mode} {json.dumps(tasks.guidance_overrides(task) | overrides)}: "
+              f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
+              f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}  "
+              f"({args.episodes} episodes, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
