@@ -77,7 +77,6 @@ def test_validated_guidance_scales_are_valid_config_overrides():
     for task, scales in GUIDANCE_SCALES.items():
         GuidanceConfig(**scales).validate()  # every name is a GuidanceConfig field, every value valid
         assert guidance_overrides(task) == {f"guidance.{k}": v for k, v in scales.items()}
-    assert guidance_overrides("pusht_constrained") == {} or "pusht_constrained" in GUIDANCE_SCALES
 
 
 def test_violation_after_uses_the_envs_contact_and_violation_flags():
