@@ -56,8 +56,8 @@ def main() -> None:
     for mode in modes:
         start = time.time()
         env_cfg = tasks.make_env_config(task)
-        runner = protocols._runner(task, pipeline.checkpoint, env_cfg, mode, None, **overrides)
-        episodes = protocols._episodes(runner, make_env(env_cfg), mode, pipeline.memory_root, seeds)
+        runner = protocols.make_runner(task, pipeline.checkpoint, env_cfg, mode, None, **overrides)
+        episodes = protocols.run_episodes(runner, make_env(env_cfg), mode, pipeline.memory_root, seeds)
         mean = {k: float(np.mean([e[k] for e in episodes]))
                 for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
         print(f"{task} {mode} {json.dumps(tasks.guidance_overrides(task) | overrides)}: "

@@ -43,7 +43,8 @@ def _episode_length(task: str, budget: Budget) -> dict:
     return {"episode_length": budget.episode_length} if budget.episode_length else {}
 
 
-def _runner(task: str, checkpoint: Path, env_cfg, mode: str, memory_root: Path | None, **overrides) -> PolicyRunner:
+def make_runner(task: str, checkpoint: Path, env_cfg, mode: str, memory_root: Path | None,
+                **overrides) -> PolicyRunner:
     """The checkpoint as sampler `mode`, with the task's validated guidance scales, then `overrides`."""
     runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, sampler=mode,
                                           **(guidance_overrides(task) | overrides))
@@ -84,7 +85,7 @@ def user_preference(env, seed: int):
     return decode_batch(np.asarray(info["user_preference"]))[0]
 
 
-def _episodes(runner, env, mode, memory_root, seeds, progress=None, extra=None) -> list[dict]:
+def run_episodes(runner, env, mode, memory_root, seeds, progress=None, extra=None) -> list[dict]:
     """One episode per seed, each memory mode on a fresh copy of the built memory; `extra(env)` adds
     per-episode fields to the record."""
     episodes = []
@@ -102,9 +103,9 @@ def _episodes(runner, env, mode, memory_root, seeds, progress=None, extra=None) 
 def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, **overrides) -> list[dict]:
     """`overrides`: policy config overrides (the sensitivity sweep's scales)."""
     env_cfg = make_env_config(task, **_episode_length(task, budget))
-    runner = _runner(task, checkpoint, env_cfg, mode, None, **overrides)
+    runner = make_runner(task, checkpoint, env_cfg, mode, None, **overrides)
     seeds = range(Q1_SEED, Q1_SEED + budget.q1_episodes)
-    return _episodes(runner, make_env(env_cfg), mode, memory_root, seeds, progress)
+    return run_episodes(runner, make_env(env_cfg), mode, memory_root, seeds, progress)
 
 
 def q2_env_configs(task: str, budget: Budget, seed: int) -> tuple[object, object, int, float, float]:
@@ -139,7 +140,7 @@ def run_q2(task, mode, checkpoint, memory_root, budget, progress=None) -> list[d
         seed = Q2_SEED + u
         stated_cfg, silent_cfg, step, old, new = q2_env_configs(task, budget, seed)
         # top_n=5: a statement overwrites the 5 nearest entries (those above delta) at every chunk.
-        runner = _runner(task, checkpoint, stated_cfg, mode, memory_root, **{"memory.top_n": 5})
+        runner = make_runner(task, checkpoint, stated_cfg, mode, memory_root, **{"memory.top_n": 5})
         for trial in range(1, TRIALS + 1):
             env = make_env(stated_cfg if trial == 1 else silent_cfg)
             result = run_episode(runner, env, seed, noise_seed=seed * 10 + trial)
@@ -157,14 +158,14 @@ def run_language(task, mode, checkpoint, memory_root, budget, progress=None) -> 
     overrides = {"guidance.choice_targets": DRINK_TARGETS}
     if mode in MEMORY_MODES:
         overrides["memory.text_encoder"] = "minilm"  # retrieve by the instruction's text embedding
-    runner = _runner(task, checkpoint, env_cfg, mode, None, **overrides)
+    runner = make_runner(task, checkpoint, env_cfg, mode, None, **overrides)
 
     def drink(env) -> dict:
         user = env.unwrapped.user
         return {"instruction": user.instruction, "choice": int(user.choice), "drink": env.unwrapped.target_drink}
 
     seeds = range(LANGUAGE_SEED, LANGUAGE_SEED + budget.language_episodes)
-    return _episodes(runner, env, mode, memory_root, seeds, progress, extra=drink)
+    return run_episodes(runner, env, mode, memory_root, seeds, progress, extra=drink)
 
 
 RUNNERS = {"q1": run_q1, "q2": run_q2, "language": run_language}

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .cells import CellStore
-from .protocols import Q1_SEED, TRIALS, _episode_length, _runner, user_preference
+from .protocols import Q1_SEED, TRIALS, _episode_length, make_runner, user_preference
 from .tasks import MODES, PUSHT, TASKS, Budget, make_env_config, task_slug
 
 LABELS = {"dp": "DP", "cg": "CG-DP", "sr": "SR", "iatten": "I-Atten", "value": "V-DP", "ragdiff": "RAG-Diff",
@@ -390,7 +390,7 @@ def render_video(task: str, checkpoint: Path, memory_root: Path, budget: Budget,
     env_cfg = make_env_config(task, **_episode_length(task, budget))
     frames = {}
     for mode in ("dp", "ragdiff"):
-        runner = _runner(task, checkpoint, env_cfg, mode, memory_root)
+        runner = make_runner(task, checkpoint, env_cfg, mode, memory_root)
         env = make_env(env_cfg, render=True)
         frames[mode] = run_episode(runner, env, Q1_SEED, render=True).frames
         env.close()
