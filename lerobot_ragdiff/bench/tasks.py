@@ -32,8 +32,8 @@ POLICY_FLAGS = {
 GUIDANCE_SCALES: dict[str, dict[str, float]] = {
     "BedBathing-v0": {"attn_scale": 0.3, "value_scale": 0.1},
     "ShelfCleaning-v0": {"attn_scale": 0.3, "value_scale": 0.1},
-    # I-Atten raised the afford rate at every scale tried: a careful snippet puts the dish clear of
-    # another episode's line of sight. Margin: the dish hangs up to about 12 cm from the tool.
+    # I-Atten raised the afford rate at the scales tried (a careful snippet puts the dish clear of
+    # another episode's line of sight). Margin: the dish hangs up to about 12 cm from the tool.
     "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12},
 }
 
