@@ -14,6 +14,7 @@ was chosen.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -26,7 +27,6 @@ import numpy as np  # noqa: E402
 
 from lerobot_ragdiff.bench import protocols, tasks  # noqa: E402
 from lerobot_ragdiff.bench.pipeline import TaskPipeline  # noqa: E402
-from lerobot_ragdiff.evaluation import make_env  # noqa: E402
 
 VALIDATION_SEED = 5000
 
@@ -52,12 +52,13 @@ def main() -> None:
     pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run)
     if not pipeline.checkpoint.exists():
         raise SystemExit(f"No checkpoint for {task} under {args.run} (expected {pipeline.checkpoint})")
+    # The full budget's Q1 protocol (each task's own episode length), on the validation seeds.
+    budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes)
     seeds = range(VALIDATION_SEED, VALIDATION_SEED + args.episodes)
     for mode in modes:
         start = time.time()
-        env_cfg = tasks.make_env_config(task)
-        runner = protocols.make_runner(task, pipeline.checkpoint, env_cfg, mode, None, **overrides)
-        episodes = protocols.run_episodes(runner, make_env(env_cfg), mode, pipeline.memory_root, seeds)
+        episodes = protocols.run_q1(task, mode, pipeline.checkpoint, pipeline.memory_root, budget,
+                                    first_seed=VALIDATION_SEED, **overrides)
         mean = {k: float(np.mean([e[k] for e in episodes]))
                 for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
         print(f"{task} {mode} {json.dumps(tasks.guidance_overrides(task) | overrides)}: "

@@ -260,8 +260,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         flat = {k: v.flatten(0, 1) for k, v in snippet.items()}
         obs_tokens = self.context_tokens_from_raw(flat)
         actions = self.stats.normalize(flat[ACTION].to(obs_tokens.device).float(), ACTION)
-        act_tokens = self.model.denoiser.embed_actions(actions)
-        tokens = torch.cat([obs_tokens, act_tokens], dim=1)
+        tokens = self.model.denoiser.snippet_tokens(obs_tokens, actions)
         return tokens.reshape(b, n * tokens.shape[1], tokens.shape[2])
 
     def _position_dims(self, dim: int) -> list[int]:
@@ -642,6 +641,12 @@ class TransformerDenoiser(nn.Module):
         """Action chunk (B, T, D_a) -> action tokens (B, T, d) in the shared action-token space."""
         return self.action_embed(actions) + self.action_pos_emb[:, : actions.shape[1]]
 
+    def snippet_tokens(self, context: Tensor, actions: Tensor) -> Tensor:
+        """Prompt tokens of snippets: their context tokens (B, T_c, d), then their normalised action
+        chunks (B, T, D_a) through the action embedding -> (B, T_c + T, d). I-Atten and
+        `prompt_training` both build P with this."""
+        return torch.cat([context, self.embed_actions(actions)], dim=1)
+
     def memory_kv(self, context: Tensor, prompt: Tensor | None = None) -> MemoryKV:
         """Keys/values of the cross-attention memory: the context C, or [C; P] with prompt tokens P."""
         memory = context if prompt is None else torch.cat([context, prompt], dim=1)
@@ -716,7 +721,7 @@ class RagDiffModel(nn.Module):
         similarity = similarity.masked_fill(~other, -2.0)
         neighbour = similarity.argmax(1)
         prompted = (torch.rand(b, device=context.device) < self.config.prompt_training) & other.any(1)
-        prompt = torch.cat([context[neighbour], self.denoiser.embed_actions(actions[neighbour])], dim=1)
+        prompt = self.denoiser.snippet_tokens(context[neighbour], actions[neighbour])
         mask = torch.cat([torch.ones_like(context[..., 0], dtype=torch.bool),
                           prompted[:, None].expand(b, prompt.shape[1])], dim=1)
         return prompt, mask

@@ -100,11 +100,13 @@ def run_episodes(runner, env, mode, memory_root, seeds, progress=None, extra=Non
     return episodes
 
 
-def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, **overrides) -> list[dict]:
-    """`overrides`: policy config overrides (the sensitivity sweep's scales)."""
+def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, first_seed: int = Q1_SEED,
+           **overrides) -> list[dict]:
+    """`overrides`: policy config overrides (the sensitivity sweep's scales). `first_seed`: the Q1
+    seeds by default; validation episodes (benchmarks/bench_validation.py) start elsewhere."""
     env_cfg = make_env_config(task, **_episode_length(task, budget))
     runner = make_runner(task, checkpoint, env_cfg, mode, None, **overrides)
-    seeds = range(Q1_SEED, Q1_SEED + budget.q1_episodes)
+    seeds = range(first_seed, first_seed + budget.q1_episodes)
     return run_episodes(runner, make_env(env_cfg), mode, memory_root, seeds, progress)
 
 
