@@ -33,9 +33,18 @@ TINY_POLICY_FLAGS = [
 ]
 
 
-def run_cli(args: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
-    proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+def run_cli(args: list[str], cwd: Path, timeout: int = 600,
+            extra_env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled", **(extra_env or {}))
+    try:
+        proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired as err:
+        # Say where it hung: the tail of what the command printed before it was killed.
+        def tail(out: bytes | str | None) -> str:
+            return (out.decode(errors="replace") if isinstance(out, bytes) else out or "")[-6000:]
+
+        raise AssertionError(f"{' '.join(args)} timed out after {timeout} s\n--- stdout ---\n{tail(err.stdout)}"
+                             f"\n--- stderr ---\n{tail(err.stderr)}") from None
     if proc.returncode != 0:
         raise AssertionError(
             f"{' '.join(args)} exited {proc.returncode}\n--- stdout ---\n{proc.stdout[-4000:]}"

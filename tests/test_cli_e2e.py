@@ -56,9 +56,12 @@ def test_lerobot_eval_runs_the_checkpoint_on_pusht(trained_checkpoint, tmp_path)
 def test_torchrun_two_processes_double_the_effective_batch(pusht_dataset, tmp_path):
     repo_id, root = pusht_dataset
     out = tmp_path / "ddp"
-    proc = run_cli([str(VENV_BIN / "torchrun"), "--nproc_per_node=2", "-m", "lerobot.scripts.lerobot_train",
-                    f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", *TINY_POLICY_FLAGS,
-                    *TRAIN_FLAGS, f"--output_dir={out}"], cwd=tmp_path)
+    # --standalone: a rendezvous store on a free port (the default fixed port 29500 may be taken);
+    # gloo on the loopback interface, so the hostname's resolution does not matter.
+    proc = run_cli([str(VENV_BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "-m",
+                    "lerobot.scripts.lerobot_train", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+                    *TINY_POLICY_FLAGS, *TRAIN_FLAGS, f"--output_dir={out}"], cwd=tmp_path, timeout=240,
+                   extra_env={"GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1"})
     log = proc.stdout + proc.stderr
     assert "Effective batch size: 4 x 2 = 8" in log
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
