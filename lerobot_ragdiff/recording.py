@@ -86,6 +86,9 @@ class RecordSettings:
     seed: int = 0
     keep_failed: bool = False
     max_attempts: int | None = None
+    # Frames the expert keeps acting after the env reports success (e.g. keeps holding the bottle
+    # still), so the demonstrations show what to do once the goal is reached, not only how to reach it.
+    frames_after_success: int = 0
     resume: bool = False
     checkpoint_every: int = 1
     image_writer_threads: int = 4
@@ -101,6 +104,8 @@ class RecordSettings:
             raise ValueError(f"`checkpoint_every` must be a positive integer. Got {self.checkpoint_every!r}.")
         if self.max_attempts is not None and self.max_attempts < self.episodes:
             raise ValueError(f"`max_attempts` ({self.max_attempts}) must be >= `episodes` ({self.episodes}).")
+        if not isinstance(self.frames_after_success, int) or self.frames_after_success < 0:
+            raise ValueError(f"`frames_after_success` must be a non-negative integer. Got {self.frames_after_success!r}.")
         if not self.repo_id or "/" not in self.repo_id:
             raise ValueError(f"`dataset.repo_id` must look like 'user/name'. Got {self.repo_id!r}.")
 
@@ -413,6 +418,18 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                 obs, _, terminated, truncated, info = env.step(action)
                 done = terminated or truncated or (max_steps is not None and n_frames >= max_steps)
             success = bool(info.get("is_success", False))
+            if success and settings.frames_after_success:
+                # the physics goes on past the env's termination; the episode's figures stay those of
+                # the step that succeeded
+                success_info = info
+                for _ in range(settings.frames_after_success):
+                    if max_steps is not None and n_frames >= max_steps:
+                        break
+                    action = np.asarray(expert.act(obs, info), dtype=np.float32)
+                    dataset.add_frame(make_frame(obs, action, info, careful, task, features, key_map))
+                    n_frames += 1
+                    obs, _, _, _, info = env.step(action)
+                info = success_info
             if success or settings.keep_failed:
                 dataset.save_episode()
                 record = {

@@ -96,6 +96,22 @@ def test_recorder_writes_caregiving_demonstrations(tmp_path):
         assert set(r["metrics"]) >= {"is_success", "force_violation_rate", "afford_violation_rate"}
 
 
+def test_recorder_keeps_the_expert_holding_after_success(tmp_path):
+    from lerobot_ragdiff.recording import RecordSettings, load_episode_log, record_dataset
+
+    cfg = CaregivingEnvConfig(task="MedicineHandover-v0", obs_type="state")
+    logs = {}
+    for extra in (0, 7):
+        root = tmp_path / f"ds{extra}"
+        record_dataset(cfg, RecordSettings(repo_id="local/handover", root=root, episodes=1, careless_fraction=0.0,
+                                           frames_after_success=extra), progress=False)
+        logs[extra] = load_episode_log(root)[0]
+    assert logs[0]["metrics"]["is_success"] and logs[7]["metrics"] == logs[0]["metrics"]
+    assert logs[7]["length"] == logs[0]["length"] + 7
+    with pytest.raises(ValueError, match="frames_after_success"):
+        RecordSettings(repo_id="local/handover", frames_after_success=-1)
+
+
 @pytest.mark.slow
 def test_recorder_cli_with_cameras(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .tasks import LANGUAGE_TASK, POLICY_FLAGS, PUSHT, Budget, env_flags, make_env_config, task_slug
+from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, LANGUAGE_TASK, POLICY_FLAGS, Budget, env_flags, make_env_config,
+                    task_slug)
 
 BIN = Path(sys.executable).parent
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
@@ -101,10 +102,10 @@ class TaskPipeline:
         if self.given_dataset is not None:
             return
         b = self.budget
-        episodes = b.pusht_demos if self.task == PUSHT else b.demos
-        args = [str(BIN / "lerobot-ragdiff-record"), *env_flags(self.task), f"--episodes={episodes}",
+        args = [str(BIN / "lerobot-ragdiff-record"), *env_flags(self.task), f"--episodes={b.demos_for(self.task)}",
                 "--careless_fraction=0.3", f"--seed={self.seed}", f"--dataset.repo_id={self.repo_id}",
-                f"--dataset.root={self.dataset_root}"]
+                f"--dataset.root={self.dataset_root}",
+                f"--frames_after_success={DEMO_FRAMES_AFTER_SUCCESS.get(self.task, 0)}"]
         if self.dataset_root.exists():
             args.append("--resume=true")  # an interrupted recording: repair and continue it
         run_logged(args, self.logs / "record.log", f"recording {self.task}")

@@ -43,13 +43,19 @@ def guidance_overrides(task: str) -> dict[str, float]:
     return {f"guidance.{name}": value for name, value in GUIDANCE_SCALES.get(task, {}).items()}
 
 
+# Frames the expert keeps acting after success when recording a task's demonstrations. Handover
+# succeeds after 5 still steps in the reach region and its episodes end there, so without these the
+# demonstrations showed only about 5 frames of holding still.
+DEMO_FRAMES_AFTER_SUCCESS: dict[str, int] = {"MedicineHandover-v0": 10}
+
+
 @dataclass(frozen=True)
 class Budget:
-    """Sizes of one benchmark run. `train_steps` is per task unless `task_train_steps` names it."""
+    """Sizes of one benchmark run. `demos` and `train_steps` are per task unless `task_demos` /
+    `task_train_steps` name it."""
 
     name: str
     demos: int
-    pusht_demos: int
     train_steps: int
     batch_size: int
     q1_episodes: int
@@ -57,7 +63,11 @@ class Budget:
     language_episodes: int
     episode_length: int | None  # None: each task's own length
     save_freq: int
+    task_demos: tuple[tuple[str, int], ...] = ()
     task_train_steps: tuple[tuple[str, int], ...] = ()
+
+    def demos_for(self, task: str) -> int:
+        return dict(self.task_demos).get(task, self.demos)
 
     def steps_for(self, task: str) -> int:
         return dict(self.task_train_steps).get(task, self.train_steps)
@@ -65,16 +75,20 @@ class Budget:
 
 BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
-    "smoke": Budget("smoke", demos=4, pusht_demos=4, train_steps=40, batch_size=16,
+    "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
     # The docs' table. Training runs at about 1.5 steps/s per task with two tasks side by side on 2 CPU
     # cores (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
     # session. The docs' figures come from two runs of these entries: the five caregiving tasks from
     # 2026-12-15, PushT from 2026-12-14.
-    "full": Budget("full", demos=60, pusht_demos=100, train_steps=2500, batch_size=64,
+    # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
+    # get 200 demos.
+    "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
+                   task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
+                               ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 5000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),
-                                     ("Serving-v0", 2500), ("DrinkFetching-v0", 1500))),
+                                     ("Serving-v0", 2500), ("DrinkFetching-v0", 2000))),
 }
 
 

@@ -68,6 +68,9 @@ class RecordConfig:
     keep_failed: bool = False
     # Give up after this many attempts (default 3 x episodes).
     max_attempts: int | None = None
+    # Frames the expert keeps acting after the env reports success (it holds the goal), so the
+    # demonstrations also show staying at the goal.
+    frames_after_success: int = 0
     # Add episodes to an existing dataset (an interrupted recording), same seeds and expert assignment.
     resume: bool = False
 
@@ -80,6 +83,7 @@ class RecordConfig:
             seed=self.seed,
             keep_failed=self.keep_failed,
             max_attempts=self.max_attempts,
+            frames_after_success=self.frames_after_success,
             resume=self.resume,
             checkpoint_every=self.dataset.checkpoint_every,
             image_writer_threads=self.dataset.image_writer_threads,
