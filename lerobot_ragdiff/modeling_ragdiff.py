@@ -460,7 +460,12 @@ class RagDiffPolicy(PreTrainedPolicy):
         keys = self._query_key(window)
         raw = self._raw_window(window)
         if self._last_chunk is None:
-            self._last_chunk = self.model.sample_chunk(window, ChunkGuidance(), "dp")
+            # A statement before the episode's first chunk: the entry's snippet is drawn on a forked random
+            # stream, so the episode's own chunks get the same noise as without a memory (every mode then
+            # samples an episode from the same noise: common random numbers).
+            device = window[OBS_STATE].device
+            with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+                self._last_chunk = self.model.sample_chunk(window, ChunkGuidance(), "dp")
         actions = self.stats.unnormalize(self._last_chunk, ACTION)
         record = None
         for i in rows:

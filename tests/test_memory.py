@@ -238,6 +238,28 @@ def test_stated_preference_goes_through_the_delta_rule_and_is_recalled(policy_an
         assert policy.last_retrieval["preferences"][0].force_threshold == 3.0
 
 
+def test_remembering_a_statement_leaves_the_episodes_sampling_noise_alone(policy_and_memory):
+    # I-Atten at attn_scale 0 is DP: with the noise stream untouched by the memory write, an episode
+    # with a statement samples exactly the actions of one without.
+    policy, memory, ds = policy_and_memory
+    o = normalized(policy, obs(ds, 20))
+    actions = {}
+    for stated in (False, True):
+        fresh = PrefMem.load(memory.root)  # a copy: the write must not leak into other tests
+        written = lambda: (len(fresh), sum(bool(e.get("updated")) for e in fresh.entries))  # noqa: E731
+        before = written()
+        policy.attach_memory(fresh)
+        with configured(policy, sampler="iatten", **{"guidance.attn_scale": 0.0}):
+            policy.reset()
+            torch.manual_seed(0)
+            if stated:
+                policy._stated[0] = Preference(force_threshold=3.0)  # as read from observation.preference
+            actions[stated] = torch.stack([policy.select_action(o) for _ in range(2 * policy.config.n_action_steps)])
+            assert (written() != before) == stated
+    torch.testing.assert_close(actions[True], actions[False], rtol=0, atol=0)
+    policy.attach_memory(memory)
+
+
 def test_policy_rejects_a_memory_of_another_policy(policy_and_memory):
     policy, memory, _ = policy_and_memory
     other = random_memory(dim=32)
