@@ -12,7 +12,8 @@ from conftest import VENV_BIN, run_cli
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise
-from lerobot_ragdiff.bench.tasks import BUDGETS, GUIDANCE_SCALES, TASKS, guidance_overrides, parse_modes, parse_tasks
+from lerobot_ragdiff.bench.tasks import (BUDGETS, GUIDANCE_SCALES, TASK_GUIDANCE, TASKS, guidance_overrides, parse_modes,
+                                         parse_tasks)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
 from lerobot_ragdiff.evaluation import EpisodeResult
 from lerobot_ragdiff.preference_codecs import decode_caregiving
@@ -77,6 +78,21 @@ def test_validated_guidance_scales_are_valid_config_overrides():
     for task, scales in GUIDANCE_SCALES.items():
         GuidanceConfig(**scales).validate()  # every name is a GuidanceConfig field, every value valid
         assert guidance_overrides(task) == {f"guidance.{k}": v for k, v in scales.items()}
+    for task, settings in TASK_GUIDANCE.items():
+        GuidanceConfig(**settings).validate()
+
+
+def test_drink_choice_targets_are_the_drinks_positions_in_the_env_state():
+    import gymnasium as gym
+
+    import gym_caregiving  # noqa: F401
+
+    env = gym.make("gym_caregiving/DrinkFetching-v0", obs_type="state", disable_env_checker=True)
+    obs, _ = env.reset(seed=0)
+    targets = TASK_GUIDANCE["DrinkFetching-v0"]["choice_targets"]
+    for choice, drink in enumerate(("can", "juice_box")):
+        np.testing.assert_allclose(obs["environment_state"][targets[str(choice)]], env.unwrapped.body_pos(drink)[:2])
+    env.close()
 
 
 def test_violation_after_uses_the_envs_contact_and_violation_flags():

@@ -38,6 +38,13 @@ GUIDANCE_SCALES: dict[str, dict[str, float]] = {
 }
 
 
+# Guidance settings that follow from a task's observation layout (not tuned), given to `lerobot-train`
+# so the checkpoint carries them. DrinkFetching's choice c (0 can, 1 juice box) is the drink at
+# observation.environment_state dims [3c, 3c+1]: a remembered choice becomes a goal at that drink's
+# current x, y (its height is left to the base: the body origin sits at the table).
+TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [0, 1], "1": [3, 4]}}}
+
+
 def guidance_overrides(task: str) -> dict[str, float]:
     """`--policy.guidance.*` overrides of `task` as PolicyRunner config overrides."""
     return {f"guidance.{name}": value for name, value in GUIDANCE_SCALES.get(task, {}).items()}
@@ -88,7 +95,8 @@ BUDGETS = {
                    task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 5000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),
-                                     ("Serving-v0", 2500), ("DrinkFetching-v0", 2000))),
+                                     ("Serving-v0", 2500), ("MedicineHandover-v0", 5000),
+                                     ("DrinkFetching-v0", 4000))),
 }
 
 
