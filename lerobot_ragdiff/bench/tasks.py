@@ -29,12 +29,15 @@ POLICY_FLAGS = {
 # Guidance scales per task, chosen on validation episodes (env seeds 5000+, never the benchmark's; see
 # docs/benchmarks.md) and applied to every sampler mode. A task not listed keeps the checkpoint's
 # defaults (attn_scale 1, value_scale 0.3).
-GUIDANCE_SCALES: dict[str, dict[str, float]] = {
+GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     "BedBathing-v0": {"attn_scale": 0.3, "value_scale": 0.1},
     "ShelfCleaning-v0": {"attn_scale": 0.3, "value_scale": 0.1},
     # I-Atten raised the afford rate at the scales tried (a careful snippet puts the dish clear of
     # another episode's line of sight). Margin: the dish hangs up to about 12 cm from the tool.
     "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12},
+    # The goal cost is in m^2 (mean over the chunk): at lambda_goal 1 it moved nothing. A constant
+    # schedule: which drink to go for is decided in the early denoising steps. I-Atten cost success.
+    "DrinkFetching-v0": {"attn_scale": 0.0, "lambda_goal": 300.0, "value_schedule": "constant"},
 }
 
 
@@ -45,7 +48,7 @@ GUIDANCE_SCALES: dict[str, dict[str, float]] = {
 TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [0, 1], "1": [3, 4]}}}
 
 
-def guidance_overrides(task: str) -> dict[str, float]:
+def guidance_overrides(task: str) -> dict[str, float | str]:
     """`--policy.guidance.*` overrides of `task` as PolicyRunner config overrides."""
     return {f"guidance.{name}": value for name, value in GUIDANCE_SCALES.get(task, {}).items()}
 
