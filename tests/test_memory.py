@@ -246,7 +246,10 @@ def test_remembering_a_statement_leaves_the_episodes_sampling_noise_alone(policy
     actions = {}
     for stated in (False, True):
         fresh = PrefMem.load(memory.root)  # a copy: the write must not leak into other tests
-        written = lambda: (len(fresh), sum(bool(e.get("updated")) for e in fresh.entries))  # noqa: E731
+
+        def written():
+            return len(fresh), sum(bool(e.get("updated")) for e in fresh.entries)
+
         before = written()
         policy.attach_memory(fresh)
         with configured(policy, sampler="iatten", **{"guidance.attn_scale": 0.0}):
