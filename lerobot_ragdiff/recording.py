@@ -305,19 +305,44 @@ def repair_dataset(root: str | Path) -> bool:
     import pyarrow.parquet as pq
 
     root = Path(root)
-    broken = []
+    broken, readable = [], []
     for sub in ("data", "meta/episodes"):
         for path in sorted((root / sub).rglob("*.parquet")):
             try:
                 pq.ParquetFile(path)
+                readable.append(path)
             except Exception:  # noqa: BLE001 - any unreadable file is an interrupted write
                 broken.append(path)
-    if not broken:
-        return False
+
+    def episodes_in(path: Path) -> set[int]:
+        return set(pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())
+
+    # A kill between LeRobot writing info.json and flushing the episode's metadata row leaves every file
+    # readable but info.json counting an episode that meta/episodes does not hold.
+    info_path = root / "meta" / "info.json"
+    listed = sum(pq.ParquetFile(p).metadata.num_rows for p in readable if "meta/episodes" in p.as_posix())
+    total = json.loads(info_path.read_text()).get("total_episodes") if info_path.exists() else listed
+    ahead = total != listed
+    if not broken and not ahead:
+        # A kill after an episode's frames were written but before it was counted: remove them.
+        orphans = [p for p in readable if min(episodes_in(p), default=-1) >= total]
+        for path in orphans:
+            path.unlink()
+        if orphans:
+            logger.warning("Repaired %s: removed %d file(s) of an episode that was never saved.", root, len(orphans))
+        return bool(orphans)
     snapshot = root / CHECKPOINT_DIR
     if not snapshot.exists():
-        raise RuntimeError(f"{root} has unreadable files {broken} and no checkpoint to restore.")
-    for path in broken:
+        raise RuntimeError(f"{root} has unreadable files {broken} or metadata ahead of its episodes, and no "
+                           "checkpoint to restore.")
+    kept = json.loads((snapshot / "info.json").read_text())["total_episodes"]
+    # the interrupted save's own files (LeRobot writes each resumed episode to new files)
+    stale = [p for p in readable if min(episodes_in(p), default=-1) >= kept]
+    mixed = [p for p in readable if p not in stale and max(episodes_in(p), default=-1) >= kept]
+    if mixed:
+        raise RuntimeError(f"{root}: {mixed} hold episodes before and after the last checkpoint ({kept} "
+                           "episodes); it cannot be restored without losing saved episodes.")
+    for path in broken + stale:
         path.unlink()
     for rel in _CHECKPOINTED:
         src = snapshot / Path(rel).name
@@ -325,7 +350,8 @@ def repair_dataset(root: str | Path) -> bool:
             tmp = root / (rel + ".tmp")
             tmp.write_bytes(src.read_bytes())
             os.replace(tmp, root / rel)
-    logger.warning("Repaired %s: removed %d interrupted file(s), restored the last checkpoint.", root, len(broken))
+    logger.warning("Repaired %s: removed %d interrupted file(s), restored the last checkpoint (%d episodes).",
+                   root, len(broken) + len(stale), kept)
     return True
 
 

@@ -189,6 +189,47 @@ def test_record_cli_killed_mid_run_keeps_saved_episodes(tmp_path):
     _ = ds[len(ds) - 1]
 
 
+def test_repair_handles_metadata_ahead_of_the_episode_rows(tmp_path):
+    # A kill after info.json counted a third episode but before its metadata row was flushed: every
+    # file is readable, the dataset is inconsistent. Repair goes back to the last checkpoint.
+    import shutil
+
+    root = tmp_path / "ahead"
+    env_cfg = small_env(episode_length=10)
+    settings = RecordSettings(repo_id="local/ahead", root=root, episodes=2, careless_fraction=0.0, keep_failed=True)
+    record_dataset(env_cfg, settings, progress=False)
+    two = tmp_path / "checkpoint_at_two"
+    shutil.copytree(root / recording.CHECKPOINT_DIR, two)
+    settings.episodes, settings.resume = 3, True
+    record_dataset(env_cfg, settings, progress=False)
+    shutil.rmtree(root / recording.CHECKPOINT_DIR)
+    shutil.copytree(two, root / recording.CHECKPOINT_DIR)
+    (root / "meta" / "episodes" / "chunk-000" / "file-002.parquet").unlink()
+    assert recording.repair_dataset(root)
+    assert not recording.repair_dataset(root)
+    ds = LeRobotDataset("local/ahead", root=root)
+    assert ds.num_episodes == 2 and len(ds) == sum(ds.meta.episodes[i]["length"] for i in range(2))
+    assert not (root / "data" / "chunk-000" / "file-002.parquet").exists()
+
+
+def test_repair_removes_the_frames_of_an_episode_never_counted(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "orphan"
+    settings = RecordSettings(repo_id="local/orphan", root=root, episodes=2, careless_fraction=0.0, keep_failed=True)
+    record_dataset(small_env(episode_length=10), settings, progress=False)
+    data = root / "data" / "chunk-000"
+    table = pq.read_table(data / "file-001.parquet")
+    table = table.set_column(table.schema.get_field_index("episode_index"), "episode_index",
+                             pa.array([2] * len(table), type=table.schema.field("episode_index").type))
+    pq.write_table(table, data / "file-002.parquet")  # frames written, the episode never counted
+    assert recording.repair_dataset(root)
+    ds = LeRobotDataset("local/orphan", root=root)
+    assert ds.num_episodes == 2 and len(ds) == sum(ds.meta.episodes[i]["length"] for i in range(2))
+    assert not (data / "file-002.parquet").exists() and (data / "file-001.parquet").exists()
+
+
 def test_repair_restores_the_last_checkpoint(tmp_path):
     root = tmp_path / "rep"
     env_cfg = small_env(episode_length=10)
