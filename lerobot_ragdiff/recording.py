@@ -300,8 +300,10 @@ def _snapshot(root: Path) -> None:
 def repair_dataset(root: str | Path) -> bool:
     """Bring a recording killed hard (SIGKILL, power loss) while saving back to its last checkpoint.
 
-    Parquet files that were still being written (no footer) are removed and the metadata restored from
-    the snapshot taken at the last checkpoint. Returns True when something was repaired."""
+    Parquet files that were still being written (no footer), and the files of an episode that info.json
+    counts but whose metadata row was never flushed, are removed and the metadata restored from the
+    snapshot taken at the last checkpoint; the frames of an episode written but never counted are
+    removed. Returns True when something was repaired."""
     import pyarrow.parquet as pq
 
     root = Path(root)
