@@ -316,8 +316,9 @@ def repair_dataset(root: str | Path) -> bool:
             except Exception:  # noqa: BLE001 - any unreadable file is an interrupted write
                 broken.append(path)
 
-    def episodes_in(path: Path) -> set[int]:
-        return set(pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())
+    # the episode indices each readable file holds, read once
+    episodes_in = {path: set(pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())
+                   for path in readable}
 
     # A kill between LeRobot writing info.json and flushing the episode's metadata row leaves every file
     # readable but info.json counting an episode that meta/episodes does not hold.
@@ -327,7 +328,7 @@ def repair_dataset(root: str | Path) -> bool:
     ahead = total != listed
     if not broken and not ahead:
         # A kill after an episode's frames were written but before it was counted: remove them.
-        orphans = [p for p in readable if min(episodes_in(p), default=-1) >= total]
+        orphans = [p for p in readable if min(episodes_in[p], default=-1) >= total]
         for path in orphans:
             path.unlink()
         if orphans:
@@ -339,8 +340,8 @@ def repair_dataset(root: str | Path) -> bool:
                            "checkpoint to restore.")
     kept = json.loads((snapshot / "info.json").read_text())["total_episodes"]
     # the interrupted save's own files (LeRobot writes each resumed episode to new files)
-    stale = [p for p in readable if min(episodes_in(p), default=-1) >= kept]
-    mixed = [p for p in readable if p not in stale and max(episodes_in(p), default=-1) >= kept]
+    stale = [p for p in readable if min(episodes_in[p], default=-1) >= kept]
+    mixed = [p for p in readable if p not in stale and max(episodes_in[p], default=-1) >= kept]
     if mixed:
         raise RuntimeError(f"{root}: {mixed} hold episodes before and after the last checkpoint ({kept} "
                            "episodes); it cannot be restored without losing saved episodes.")
