@@ -61,7 +61,7 @@ def main() -> None:
                                     first_seed=VALIDATION_SEED, **overrides)
         mean = {k: float(np.mean([e[k] for e in episodes]))
                 for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
-        print(f"{task} {mode} {json.dumps(tasks.guidance_overrides(task) | overrides)}: "
+        print(f"{task} {mode} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
               f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
               f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}  "
               f"({args.episodes} episodes, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",

@@ -12,8 +12,8 @@ from conftest import VENV_BIN, run_cli
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise
-from lerobot_ragdiff.bench.tasks import (BUDGETS, GUIDANCE_SCALES, TASK_GUIDANCE, TASKS, guidance_overrides, parse_modes,
-                                         parse_tasks)
+from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, TASK_GUIDANCE, TASKS,
+                                         eval_overrides, parse_modes, parse_tasks)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
 from lerobot_ragdiff.evaluation import EpisodeResult
 from lerobot_ragdiff.preference_codecs import decode_caregiving
@@ -73,11 +73,19 @@ def test_report_arithmetic_and_table_layout(tmp_path):
     assert plot_language([lang], tmp_path / "language.png") and plot_q2([q2], tmp_path / "q2.png")
 
 
-def test_validated_guidance_scales_are_valid_config_overrides():
-    assert set(GUIDANCE_SCALES) <= set(TASKS)
-    for task, scales in GUIDANCE_SCALES.items():
+def test_validated_eval_overrides_are_valid_config_overrides():
+    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
+
+    assert set(GUIDANCE_SCALES) <= set(TASKS) and set(EVAL_N_ACTION_STEPS) <= set(TASKS)
+    for task in TASKS:
+        scales = GUIDANCE_SCALES.get(task, {})
         GuidanceConfig(**scales).validate()  # every name is a GuidanceConfig field, every value valid
-        assert guidance_overrides(task) == {f"guidance.{k}": v for k, v in scales.items()}
+        executed = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
+        assert eval_overrides(task) == executed | {f"guidance.{k}": v for k, v in scales.items()}
+        # The benchmark's base (POLICY_FLAGS, default horizon) accepts the executed-action count.
+        RagDiffConfig(**POLICY_FLAGS, **executed, pretrained_backbone_weights=None)
+    with pytest.raises(ValueError, match="n_action_steps"):
+        RagDiffConfig(**POLICY_FLAGS, n_action_steps=16, pretrained_backbone_weights=None)
     for task, settings in TASK_GUIDANCE.items():
         GuidanceConfig(**settings).validate()
 

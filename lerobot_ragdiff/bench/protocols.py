@@ -22,7 +22,7 @@ import numpy as np
 
 from ..evaluation import EpisodeResult, PolicyRunner, make_env, run_episode
 from ..preference_codecs import decode_batch
-from .tasks import LANGUAGE_TASK, MEMORY_MODES, PUSHT, Budget, guidance_overrides, make_env_config
+from .tasks import LANGUAGE_TASK, MEMORY_MODES, PUSHT, Budget, eval_overrides, make_env_config
 
 PROTOCOLS = ("q1", "q2", "language")
 Q1_SEED, Q2_SEED, LANGUAGE_SEED = 1000, 2000, 3000
@@ -47,7 +47,7 @@ def make_runner(task: str, checkpoint: Path, env_cfg, mode: str, memory_root: Pa
                 **overrides) -> PolicyRunner:
     """The checkpoint as sampler `mode`, with the task's validated guidance scales, then `overrides`."""
     runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, sampler=mode,
-                                          **(guidance_overrides(task) | overrides))
+                                          **(eval_overrides(task) | overrides))
     if mode in MEMORY_MODES and memory_root is not None:
         runner.policy.attach_memory(load_memory(memory_root))
     return runner

@@ -31,7 +31,9 @@ POLICY_FLAGS = {
 # defaults (attn_scale 1, value_scale 0.3).
 GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     "BedBathing-v0": {"attn_scale": 0.3, "value_scale": 0.1},
-    "ShelfCleaning-v0": {"attn_scale": 0.3, "value_scale": 0.1},
+    # With 15 executed actions per chunk (below), I-Atten at 0.3 and value guidance at 0.1 cost
+    # ShelfCleaning success on validation; 0 / 0.03 kept DP's success.
+    "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.03},
     # I-Atten raised the afford rate at the scales tried (a careful snippet puts the dish clear of
     # another episode's line of sight). Margin: the dish hangs up to about 12 cm from the tool.
     "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12},
@@ -48,9 +50,19 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
 TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [0, 1], "1": [3, 4]}}}
 
 
-def guidance_overrides(task: str) -> dict[str, float | str]:
-    """`--policy.guidance.*` overrides of `task` as PolicyRunner config overrides."""
-    return {f"guidance.{name}": value for name, value in GUIDANCE_SCALES.get(task, {}).items()}
+# Actions executed per sampled chunk at evaluation, for every sampler mode (training never reads it).
+# LeRobot's diffusion default, 8 of the 16-step horizon, replans twice as often; on the validation seeds
+# DP's success rose with 15 (the most the horizon allows) on every caregiving task, e.g. BedBathing
+# 0.15 -> 0.62 and MedicineHandover 0.47 -> 0.65 (docs/benchmarks.md). A mode that reads the
+# preference channel still replans at once on a new statement. PushT keeps the default.
+EVAL_N_ACTION_STEPS: dict[str, int] = {task: 15 for task in CAREGIVING_TASKS}
+
+
+def eval_overrides(task: str) -> dict[str, float | str | int]:
+    """PolicyRunner config overrides of `task` at evaluation: its executed actions per chunk and its
+    `--policy.guidance.*` scales."""
+    steps = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
+    return steps | {f"guidance.{name}": value for name, value in GUIDANCE_SCALES.get(task, {}).items()}
 
 
 # Frames the expert keeps acting after success when recording a task's demonstrations. Handover
@@ -97,7 +109,7 @@ BUDGETS = {
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
                    task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
-                   task_train_steps=((PUSHT, 5000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),
+                   task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),
                                      ("Serving-v0", 2500), ("MedicineHandover-v0", 5000),
                                      ("DrinkFetching-v0", 4000))),
 }

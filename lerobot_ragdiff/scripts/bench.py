@@ -112,11 +112,19 @@ def run(cfg: BenchConfig) -> Path:
         sweep = [c for c in sweep if not store.has(cfg.sensitivity_task, "sensitivity", c.name)]
         total = sum(cell_size(t, p, budget) for t, p, _ in todo) + len(sweep) * budget.q1_episodes
         with tqdm(total=total, desc="Evaluating cells", unit="ep") as bar:
+            # Each cell is checked again just before it runs: a parallel run (e.g. over other tasks, with
+            # the same sensitivity task) may have finished it meanwhile.
             for task, protocol, mode in todo:
+                if store.has(task, protocol, mode):
+                    bar.update(cell_size(task, protocol, budget))
+                    continue
                 bar.set_postfix_str(f"{task} {protocol} {mode}")
                 pipeline = pipelines[task]
                 store.save(run_cell(task, protocol, mode, pipeline.checkpoint, pipeline.memory_root, budget, bar))
             for cell in sweep:
+                if store.has(cfg.sensitivity_task, "sensitivity", cell.name):
+                    bar.update(budget.q1_episodes)
+                    continue
                 bar.set_postfix_str(f"sensitivity {cell.name}")
                 pipeline = pipelines.get(cfg.sensitivity_task) or TaskPipeline(cfg.sensitivity_task, budget, cfg.out)
                 store.save(cell.run(pipeline.checkpoint, pipeline.memory_root, budget, bar))
