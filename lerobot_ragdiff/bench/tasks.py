@@ -101,8 +101,9 @@ BUDGETS = {
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
     # The docs' table. Training runs at about 1.5 steps/s per task with two tasks side by side on 2 CPU
     # cores (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
-    # session. The docs' figures come from runs of these entries: the caregiving tasks from 2026-12-15
-    # (ShelfCleaning's and Serving's bases from run B, the others from run C), PushT from 2026-12-14.
+    # session. The docs' figures (run D, 2026-12-15) come from bases trained with these entries:
+    # ShelfCleaning's and Serving's in run B, BedBathing's, MedicineHandover's and DrinkFetching's in
+    # run C, PushT's in run D.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
