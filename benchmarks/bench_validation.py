@@ -7,8 +7,9 @@ was chosen.
         --run=outputs/bench_full --modes=dp,ragdiff --episodes=12 \
         --overrides='{"guidance.attn_scale": 0.3, "guidance.value_scale": 0.1}'
 
-`--overrides` are policy config overrides applied on top of the task's current GUIDANCE_SCALES (pass
-`--defaults` to start from the checkpoint's own scales instead). Prints one line per mode.
+`--overrides` are policy config overrides applied on top of the task's EVAL_N_ACTION_STEPS and
+GUIDANCE_SCALES (pass `--defaults` to start from the checkpoint's own scales instead). Prints one line
+per mode.
 """
 
 from __future__ import annotations

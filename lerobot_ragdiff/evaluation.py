@@ -70,8 +70,12 @@ class PolicyRunner:
             target = policy.config
             *parents, leaf = name.split(".")
             for parent in parents:
-                target = getattr(target, parent)
+                target = getattr(target, parent, None)
+            if target is None or not hasattr(target, leaf):
+                raise ValueError(f"Unknown policy config override {name!r}")
             setattr(target, leaf, value)
+        if config_overrides:
+            policy.config.__post_init__()  # an override gets the checks a config file gets
         return cls(policy, env_cfg, path)
 
     @torch.inference_mode()

@@ -197,3 +197,25 @@ def test_bench_smoke_end_to_end_and_resumable(tmp_path):
     stamps |= {p: p.stat().st_mtime_ns for p in out.glob("*/train/checkpoints/last/pretrained_model/model.safetensors")}
     run_cli(args, cwd=tmp_path, timeout=300)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+def test_policy_runner_checks_config_overrides():
+    from pathlib import Path
+
+    from gym_pusht_constrained.env_config import PushtConstrainedEnvConfig
+
+    import lerobot_ragdiff
+    from lerobot_ragdiff.evaluation import PolicyRunner
+
+    checkpoint = Path(lerobot_ragdiff.__file__).parent / "demo_assets" / "checkpoint"
+    env_cfg = PushtConstrainedEnvConfig(obs_type="environment_state_agent_pos")
+    runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, n_action_steps=4, **{"guidance.value_scale": 0.5})
+    assert runner.policy.config.n_action_steps == 4 and runner.policy.config.guidance.value_scale == 0.5
+    with pytest.raises(ValueError, match="n_action_steps"):  # more than the chunk holds
+        PolicyRunner.from_pretrained(checkpoint, env_cfg, n_action_steps=99)
+    with pytest.raises(ValueError, match="value_scale"):
+        PolicyRunner.from_pretrained(checkpoint, env_cfg, **{"guidance.value_scale": -1.0})
+    with pytest.raises(ValueError, match="Unknown policy config override 'guidance.valu_scale'"):
+        PolicyRunner.from_pretrained(checkpoint, env_cfg, **{"guidance.valu_scale": 0.5})
+    with pytest.raises(ValueError, match="Unknown policy config override 'guidanc.value_scale'"):
+        PolicyRunner.from_pretrained(checkpoint, env_cfg, **{"guidanc.value_scale": 0.5})

@@ -45,7 +45,8 @@ def _episode_length(task: str, budget: Budget) -> dict:
 
 def make_runner(task: str, checkpoint: Path, env_cfg, mode: str, memory_root: Path | None,
                 **overrides) -> PolicyRunner:
-    """The checkpoint as sampler `mode`, with the task's validated guidance scales, then `overrides`."""
+    """The checkpoint as sampler `mode`, with the task's validated evaluation settings (`eval_overrides`),
+    then `overrides`."""
     runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, sampler=mode,
                                           **(eval_overrides(task) | overrides))
     if mode in MEMORY_MODES and memory_root is not None:
