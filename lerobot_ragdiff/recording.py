@@ -307,12 +307,11 @@ def repair_dataset(root: str | Path) -> bool:
     import pyarrow.parquet as pq
 
     root = Path(root)
-    broken, readable = [], []
+    broken, readable = [], {}  # readable: path -> its row count (from the footer the check reads anyway)
     for sub in ("data", "meta/episodes"):
         for path in sorted((root / sub).rglob("*.parquet")):
             try:
-                pq.ParquetFile(path)
-                readable.append(path)
+                readable[path] = pq.ParquetFile(path).metadata.num_rows
             except Exception:  # noqa: BLE001 - any unreadable file is an interrupted write
                 broken.append(path)
 
@@ -323,7 +322,7 @@ def repair_dataset(root: str | Path) -> bool:
     # A kill between LeRobot writing info.json and flushing the episode's metadata row leaves every file
     # readable but info.json counting an episode that meta/episodes does not hold.
     info_path = root / "meta" / "info.json"
-    listed = sum(pq.ParquetFile(p).metadata.num_rows for p in readable if "meta/episodes" in p.as_posix())
+    listed = sum(rows for p, rows in readable.items() if "meta/episodes" in p.as_posix())
     total = json.loads(info_path.read_text()).get("total_episodes") if info_path.exists() else listed
     ahead = total != listed
     if not broken and not ahead:
