@@ -122,7 +122,7 @@ class TaskPipeline:
                 "--policy.pretrained_backbone_weights=null", *policy,
                 f"--policy.guidance.train_constraint={constraint}", f"--steps={steps}",
                 f"--batch_size={b.batch_size}", f"--save_freq={min(b.save_freq, steps)}", "--log_freq=100",
-                "--num_workers=0", f"--seed={self.seed}", "--wandb.enable=false", "--env_eval_freq=0",
+                f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--wandb.enable=false", "--env_eval_freq=0",
                 f"--output_dir={out}"]
 
     def _train(self) -> None:

@@ -85,6 +85,9 @@ class Budget:
     language_episodes: int
     episode_length: int | None  # None: each task's own length
     save_freq: int
+    # DataLoader workers of `lerobot-train`. LeRobotDataset's per-item loading takes about 80 % of a
+    # training step here, so two workers beside the update roughly halve the step time on 2 cores.
+    num_workers: int = 0
     task_demos: tuple[tuple[str, int], ...] = ()
     task_train_steps: tuple[tuple[str, int], ...] = ()
 
@@ -99,15 +102,15 @@ BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
-    # The docs' table. Training runs at about 1.5 steps/s per task with two tasks side by side on 2 CPU
-    # cores (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
+    # The docs' table. Training runs at about 1 step/s on 2 CPU cores with two loader workers
+    # (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
     # session. The docs' figures (run D, 2026-12-15) come from bases trained with these entries:
     # ShelfCleaning's and Serving's in run B, BedBathing's, MedicineHandover's and DrinkFetching's in
     # run C, PushT's in run D.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
-                   q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
+                   q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
                    task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),
