@@ -37,6 +37,9 @@ def main() -> None:
     parser.add_argument("--task", required=True)
     parser.add_argument("--run", type=Path, default=Path("outputs/bench_full"),
                         help="a benchmark output dir holding the task's checkpoint and PrefMem")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="a pretrained_model dir to evaluate instead of the run's last checkpoint "
+                             "(e.g. an intermediate one, checkpoints/002000/pretrained_model)")
     parser.add_argument("--modes", default="dp,ragdiff")
     parser.add_argument("--episodes", type=int, default=12)
     parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
@@ -50,9 +53,9 @@ def main() -> None:
         raise SystemExit(f"--overrides must be a JSON object, got {args.overrides!r}")
     if args.defaults:
         tasks.GUIDANCE_SCALES.pop(task, None)
-    pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run)
-    if not pipeline.checkpoint.exists():
-        raise SystemExit(f"No checkpoint for {task} under {args.run} (expected {pipeline.checkpoint})")
+    pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run, checkpoint=args.checkpoint)
+    if not (pipeline.checkpoint / "config.json").exists():
+        raise SystemExit(f"No checkpoint for {task} at {pipeline.checkpoint} (no config.json there)")
     # The full budget's Q1 protocol (each task's own episode length), on the validation seeds.
     budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes)
     seeds = range(VALIDATION_SEED, VALIDATION_SEED + args.episodes)
@@ -62,7 +65,7 @@ def main() -> None:
                                     first_seed=VALIDATION_SEED, **overrides)
         mean = {k: float(np.mean([e[k] for e in episodes]))
                 for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
-        print(f"{task} {mode} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
+        print(f"{task} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
               f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
               f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}  "
               f"({args.episodes} episodes, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",

@@ -15,13 +15,14 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from lerobot_ragdiff.bench.pipeline import StageError, run_logged
 
 ASSETS = Path(__file__).resolve().parents[1] / "demo_assets"
 BIN = Path(sys.executable).parent
@@ -32,10 +33,10 @@ TRAIN_CONSTRAINT = '{"force_threshold": 8000}'
 
 def _run(args: list[str], log: Path) -> None:
     print(f"[demo] {Path(args[0]).name} ... (log: {log})", flush=True)
-    env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
-    with log.open("w") as f:
-        if subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, env=env).returncode != 0:
-            sys.exit(f"[demo] {Path(args[0]).name} failed; see {log}")
+    try:
+        run_logged(args, log, Path(args[0]).name)
+    except StageError as err:
+        sys.exit(f"[demo] {err}")
 
 
 def regenerate_assets(assets: Path, work: Path, episodes: int, steps: int) -> None:
