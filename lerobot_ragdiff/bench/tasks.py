@@ -30,6 +30,7 @@ POLICY_FLAGS = {
 # docs/benchmarks.md) and applied to every sampler mode. A task not listed keeps the checkpoint's
 # defaults (attn_scale 1, value_scale 0.3).
 GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
+    # Chosen on run C's 3,000-step base; on run E's 4,000-step base they cost success (docs).
     "BedBathing-v0": {"attn_scale": 0.3, "value_scale": 0.1},
     # With 15 executed actions per chunk (below), I-Atten at 0.3 and value guidance at 0.1 cost
     # ShelfCleaning success on validation; 0 / 0.03 kept DP's success.
@@ -104,16 +105,16 @@ BUDGETS = {
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
     # The docs' table. Training runs at about 1 step/s on 2 CPU cores with two loader workers
     # (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
-    # session. The docs' figures (run D, 2026-12-15) come from bases trained with these entries:
-    # ShelfCleaning's and Serving's in run B, BedBathing's, MedicineHandover's and DrinkFetching's in
-    # run C, PushT's in run D.
+    # session. The docs' figures (runs D and E) come from bases trained with these entries:
+    # ShelfCleaning's and Serving's in run B, MedicineHandover's and DrinkFetching's in run C, PushT's
+    # in run D, BedBathing's (4,000 steps, chosen on validation episodes) in run E.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
                    task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
-                   task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 3000), ("ShelfCleaning-v0", 2000),
+                   task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),
                                      ("Serving-v0", 2500), ("MedicineHandover-v0", 5000),
                                      ("DrinkFetching-v0", 4000))),
 }
