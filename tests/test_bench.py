@@ -33,13 +33,16 @@ def test_task_and_mode_names_are_checked():
     ("--budget=huge", "budget"), ("--tasks=Cooking", "Cooking"), ("--protocols=q3", "q3"),
     ("--checkpoint=/nonexistent", "one task"), ("--tasks=Serving --checkpoint=/nonexistent", "does not exist"),
 ])
-def test_bench_cli_rejects_bad_flags(flag, message, tmp_path):
-    import subprocess
+def test_bench_cli_rejects_bad_flags(flag, message, tmp_path, monkeypatch):
+    # In-process (the console script's `main`), so the five cases pay LeRobot's import time once.
+    from lerobot_ragdiff.scripts import bench
 
-    proc = subprocess.run([str(VENV_BIN / "lerobot-ragdiff-bench"), *flag.split(), f"--output_dir={tmp_path}"],
-                          capture_output=True, text=True, cwd=tmp_path, env=dict(os.environ, HF_HUB_OFFLINE="1"))
-    assert proc.returncode != 0
-    assert message in proc.stderr
+    monkeypatch.setattr("sys.argv", ["lerobot-ragdiff-bench", *flag.split(), f"--output_dir={tmp_path}"])
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main()
+    error = str(exit_info.value.code)
+    assert error.startswith("lerobot-ragdiff-bench: error: ") and message in error
+    assert "\n" not in error and "instantiate" not in error  # one line: the check's words, not draccus's wrapper
     assert not any(tmp_path.iterdir())  # nothing was started
 
 

@@ -1,7 +1,7 @@
 """End-to-end: the unchanged `lerobot-train` / `lerobot-eval` CLIs with `--policy.type=ragdiff`."""
 
 import json
-import subprocess
+import sys
 
 import pytest
 import torch
@@ -67,29 +67,48 @@ def test_torchrun_two_processes_double_the_effective_batch(pusht_dataset, tmp_pa
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
 
+# `lerobot-eval`'s own entry point (the console script's `lerobot.scripts.lerobot_eval:main`), called once
+# per argument list in one process, so the seven sampler modes pay LeRobot's import time once.
+EVAL_MANY = """
+import json, sys
+from lerobot.scripts.lerobot_eval import main
+for argv in json.loads(sys.argv[1]):
+    sys.argv = ["lerobot-eval", *argv]
+    main()
+"""
+
+
 @pytest.mark.slow
-def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, pusht_dataset, tmp_path):
+def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, pusht_dataset, tmp_path, capsys):
+    from lerobot_ragdiff.scripts import memory as memory_cli
+
     repo_id, root = pusht_dataset
     memory = tmp_path / "prefmem"
     run_cli([str(VENV_BIN / "lerobot-ragdiff-memory"), "build", f"--policy.path={trained_checkpoint}",
              f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--out={memory}", "--stride=5"], cwd=tmp_path)
-    summary = json.loads(run_cli([str(VENV_BIN / "lerobot-ragdiff-memory"), "inspect", f"--path={memory}"],
-                                 cwd=tmp_path).stdout)
-    assert summary["entries"] == 3 * 6 and summary["encoder"] == "policy"
-    run_cli([str(VENV_BIN / "lerobot-ragdiff-memory"), "update", f"--path={memory}", "--entry=0,1",
-             '--preference={"force_threshold": 4}'], cwd=tmp_path)
-    summary = json.loads(run_cli([str(VENV_BIN / "lerobot-ragdiff-memory"), "inspect", f"--path={memory}"],
-                                 cwd=tmp_path).stdout)
-    assert summary["updated_entries"] == 2 and summary["with_force_threshold"] == 2
-    bad = subprocess.run([str(VENV_BIN / "lerobot-ragdiff-memory"), "update", f"--path={memory}", "--entry=0",
-                          '--preference={"force_threshold": -4}'], capture_output=True, text=True)
-    assert bad.returncode != 0 and "force_threshold must be a positive" in bad.stderr
 
-    for mode in ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard"):
-        out = tmp_path / f"eval_{mode}"
-        run_cli([str(VENV_BIN / "lerobot-eval"), f"--policy.path={trained_checkpoint}", f"--policy.sampler={mode}",
-                 f"--policy.memory.path={memory}", f"--policy.guidance.preference={REGION_PREFERENCE}",
-                 "--env.type=pusht", "--env.obs_type=environment_state_agent_pos", "--env.episode_length=8",
-                 "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}"],
-                cwd=tmp_path)
-        assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1, mode
+    def inspect() -> dict:
+        capsys.readouterr()
+        memory_cli.main(["inspect", f"--path={memory}"])
+        return json.loads(capsys.readouterr().out)
+
+    summary = inspect()
+    assert summary["entries"] == 3 * 6 and summary["encoder"] == "policy"
+    memory_cli.main(["update", f"--path={memory}", "--entry=0,1", '--preference={"force_threshold": 4}'])
+    summary = inspect()
+    assert summary["updated_entries"] == 2 and summary["with_force_threshold"] == 2
+    with pytest.raises(SystemExit) as bad:
+        memory_cli.main(["update", f"--path={memory}", "--entry=0", '--preference={"force_threshold": -4}'])
+    assert "force_threshold must be a positive" in str(bad.value.code)
+    assert inspect() == summary  # the rejected update stored nothing
+
+    modes = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
+    runs = [[f"--policy.path={trained_checkpoint}", f"--policy.sampler={mode}", f"--policy.memory.path={memory}",
+             f"--policy.guidance.preference={REGION_PREFERENCE}", "--env.type=pusht",
+             "--env.obs_type=environment_state_agent_pos", "--env.episode_length=8", "--eval.n_episodes=1",
+             "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / f'eval_{mode}'}"]
+            for mode in modes]
+    run_cli([sys.executable, "-c", EVAL_MANY, json.dumps(runs)], cwd=tmp_path)
+    for mode in modes:
+        info = json.loads((tmp_path / f"eval_{mode}" / "eval_info.json").read_text())
+        assert info["overall"]["n_episodes"] == 1, mode

@@ -145,11 +145,18 @@ def bench(cfg: BenchConfig):
 
 
 def main():
+    from draccus.utils import ParsingError
+
     from lerobot_ragdiff.bench.pipeline import StageError
 
     try:
         bench()
-    except (ValueError, StageError) as err:  # bad flags, a failed stage: one line naming the problem (and log)
+    except ParsingError as err:
+        # draccus wraps BenchConfig's own check in "Couldn't instantiate class ..."; say the check's words.
+        while err.__cause__ is not None:
+            err = err.__cause__
+        sys.exit(f"lerobot-ragdiff-bench: error: {err}")
+    except (ValueError, StageError) as err:  # a failed stage: one line naming the problem (and its log)
         sys.exit(f"lerobot-ragdiff-bench: error: {err}")
 
 
