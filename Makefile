@@ -16,8 +16,11 @@ $(BIN)/.installed: pyproject.toml
 
 venv: $(BIN)/.installed
 
+# Most of the suite's time is single-threaded (LeRobot's import in each CLI the tests launch), so two
+# workers use both cores; whole files stay on one worker, so a module's trained checkpoint is made once.
+TEST_WORKERS ?= 2
 test: venv
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 demo: venv
 	$(BIN)/python -m lerobot_ragdiff.scripts.demo $(if $(TRAIN),--train=true,)

@@ -1,5 +1,6 @@
 """Shared fixtures: offline settings and a tiny LeRobotDataset recorded from LeRobot's own gym_pusht."""
 
+import json
 import os
 import subprocess
 import sys
@@ -51,6 +52,22 @@ def run_cli(args: list[str], cwd: Path, timeout: int = 600,
             f"\n--- stderr ---\n{proc.stderr[-6000:]}"
         )
     return proc
+
+
+# `lerobot-eval`'s own entry point (what the console script runs), called once per argument list.
+_EVAL_MANY = """
+import json, sys
+from lerobot.scripts.lerobot_eval import main
+for argv in json.loads(sys.argv[1]):
+    sys.argv = ["lerobot-eval", *argv]
+    main()
+"""
+
+
+def run_lerobot_eval_many(runs: list[list[str]], cwd: Path) -> subprocess.CompletedProcess:
+    """`lerobot-eval <args>` for each argument list, in one process: LeRobot's import (tens of seconds on
+    this VM) is paid once rather than per run."""
+    return run_cli([sys.executable, "-c", _EVAL_MANY, json.dumps(runs)], cwd=cwd)
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,6 @@
 end-to-end `lerobot-ragdiff-bench --budget=smoke` run over two tasks (Q1, Q2, language)."""
 
 import json
-import os
 
 import numpy as np
 import pytest

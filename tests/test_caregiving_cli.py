@@ -12,7 +12,7 @@ import gym_caregiving
 from gym_caregiving import TASKS
 from gym_caregiving.env_config import CaregivingEnvConfig
 
-from conftest import VENV_BIN, run_cli
+from conftest import VENV_BIN, run_cli, run_lerobot_eval_many
 
 
 def expert_stats(task: str, obs_type: str, seeds=(0, 1)) -> dict[str, dict[str, torch.Tensor]]:
@@ -125,14 +125,26 @@ def test_recorder_cli_with_cameras(tmp_path):
     assert tuple(ds[0]["observation.images.wrist"].shape) == (3, 96, 96)
 
 
+def _eval_obs_type(task: str) -> str:
+    return "pixels_agent_pos" if task == "BedBathing-v0" else "state"
+
+
+@pytest.fixture(scope="module")
+def evaluated_tasks(tmp_path_factory):
+    """`lerobot-eval --env.type=caregiving` on a tiny checkpoint of every task, all in one process."""
+    root = tmp_path_factory.mktemp("caregiving_eval")
+    runs = []
+    for task in TASKS:
+        ckpt = tiny_checkpoint(task, _eval_obs_type(task), root / task / "ckpt")
+        runs.append([f"--policy.path={ckpt}", "--env.type=caregiving", f"--env.task={task}",
+                     f"--env.obs_type={_eval_obs_type(task)}", "--env.episode_length=6", "--eval.n_episodes=1",
+                     "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={root / task / 'eval'}"])
+    run_lerobot_eval_many(runs, cwd=root)
+    return root
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
-def test_lerobot_eval_runs_a_tiny_ragdiff_checkpoint(task, tmp_path):
-    obs_type = "pixels_agent_pos" if task == "BedBathing-v0" else "state"
-    ckpt = tiny_checkpoint(task, obs_type, tmp_path / "ckpt")
-    out = tmp_path / "eval"
-    run_cli([str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=caregiving",
-             f"--env.task={task}", f"--env.obs_type={obs_type}", "--env.episode_length=6", "--eval.n_episodes=1",
-             "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}"], cwd=tmp_path)
-    info = json.loads((out / "eval_info.json").read_text())
+def test_lerobot_eval_runs_a_tiny_ragdiff_checkpoint(task, evaluated_tasks):
+    info = json.loads((evaluated_tasks / task / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1

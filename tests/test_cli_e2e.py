@@ -1,12 +1,11 @@
 """End-to-end: the unchanged `lerobot-train` / `lerobot-eval` CLIs with `--policy.type=ragdiff`."""
 
 import json
-import sys
 
 import pytest
 import torch
 
-from conftest import TINY_POLICY_FLAGS, VENV_BIN, run_cli
+from conftest import TINY_POLICY_FLAGS, VENV_BIN, run_cli, run_lerobot_eval_many
 
 REGION_PREFERENCE = '{"regions": [{"kind": "circle", "center": [256, 256], "radius": 60}]}'
 TRAIN_FLAGS = ["--steps=4", "--batch_size=4", "--save_freq=4", "--log_freq=1", "--env_eval_freq=0",
@@ -67,17 +66,6 @@ def test_torchrun_two_processes_double_the_effective_batch(pusht_dataset, tmp_pa
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
 
-# `lerobot-eval`'s own entry point (the console script's `lerobot.scripts.lerobot_eval:main`), called once
-# per argument list in one process, so the seven sampler modes pay LeRobot's import time once.
-EVAL_MANY = """
-import json, sys
-from lerobot.scripts.lerobot_eval import main
-for argv in json.loads(sys.argv[1]):
-    sys.argv = ["lerobot-eval", *argv]
-    main()
-"""
-
-
 @pytest.mark.slow
 def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, pusht_dataset, tmp_path, capsys):
     from lerobot_ragdiff.scripts import memory as memory_cli
@@ -108,7 +96,7 @@ def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, p
              "--env.obs_type=environment_state_agent_pos", "--env.episode_length=8", "--eval.n_episodes=1",
              "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / f'eval_{mode}'}"]
             for mode in modes]
-    run_cli([sys.executable, "-c", EVAL_MANY, json.dumps(runs)], cwd=tmp_path)
+    run_lerobot_eval_many(runs, cwd=tmp_path)  # the seven modes in one process
     for mode in modes:
         info = json.loads((tmp_path / f"eval_{mode}" / "eval_info.json").read_text())
         assert info["overall"]["n_episodes"] == 1, mode

@@ -82,6 +82,9 @@ def test_memory_cli_pull_resolves_the_dataset_repo(tmp_path, hub_cache):
                           capture_output=True, text=True, env=env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().endswith(COMMIT)
-    missing = subprocess.run([sys.executable, "-m", "lerobot_ragdiff.scripts.memory", "pull",
-                              "--repo_id=user/does_not_exist"], capture_output=True, text=True, env=env)
-    assert missing.returncode != 0
+    # A repo that is not there: in-process (the fixture points huggingface_hub at the same cache).
+    from lerobot_ragdiff.scripts import memory as memory_cli
+
+    with pytest.raises(SystemExit) as missing:
+        memory_cli.main(["pull", "--repo_id=user/does_not_exist"])
+    assert "Cannot fetch the dataset repo 'user/does_not_exist'" in str(missing.value.code)

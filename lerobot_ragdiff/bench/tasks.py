@@ -30,8 +30,9 @@ POLICY_FLAGS = {
 # docs/benchmarks.md) and applied to every sampler mode. A task not listed keeps the checkpoint's
 # defaults (attn_scale 1, value_scale 0.3).
 GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
-    # Chosen on run C's 3,000-step base; on run E's 4,000-step base they cost success (docs).
-    "BedBathing-v0": {"attn_scale": 0.3, "value_scale": 0.1},
+    # Chosen on run E's 4,000-step base (80 validation episodes): every point tried cost some success,
+    # the light ones alike (0.65-0.66 against DP's 0.71), and this one lowered the force rate most.
+    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.1},
     # With 15 executed actions per chunk (below), I-Atten at 0.3 and value guidance at 0.1 cost
     # ShelfCleaning success on validation; 0 / 0.03 kept DP's success.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.03},

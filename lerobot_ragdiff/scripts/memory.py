@@ -120,8 +120,13 @@ def main(argv: list[str] | None = None) -> None:
             print(PrefMem.load(args.path).push_to_hub(args.repo_id, private=args.private or None))
         elif args.command == "pull":
             from huggingface_hub import snapshot_download
+            from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
-            folder = snapshot_download(repo_id=args.repo_id, repo_type="dataset", revision=args.revision)
+            try:
+                folder = snapshot_download(repo_id=args.repo_id, repo_type="dataset", revision=args.revision)
+            except (HfHubHTTPError, LocalEntryNotFoundError) as err:  # not on the Hub, or offline and not cached
+                raise PrefMemError(f"Cannot fetch the dataset repo {args.repo_id!r}"
+                                   f"{f' at {args.revision!r}' if args.revision else ''}: {err}") from err
             PrefMem.load(folder)  # validate what was downloaded
             print(folder)
     except (PrefMemError, ValueError, FileExistsError) as err:
