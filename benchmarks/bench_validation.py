@@ -51,11 +51,12 @@ def main() -> None:
     overrides = json.loads(args.overrides)
     if not isinstance(overrides, dict):
         raise SystemExit(f"--overrides must be a JSON object, got {args.overrides!r}")
-    if args.defaults:
-        tasks.GUIDANCE_SCALES.pop(task, None)
     pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run, checkpoint=args.checkpoint)
     if not (pipeline.checkpoint / "config.json").exists():
         raise SystemExit(f"No checkpoint for {task} at {pipeline.checkpoint} (no config.json there)")
+    if args.defaults:  # the checkpoint's own values of the scales the task's GUIDANCE_SCALES sets
+        saved = json.loads((pipeline.checkpoint / "config.json").read_text())["guidance"]
+        overrides = {f"guidance.{name}": saved[name] for name in tasks.GUIDANCE_SCALES.get(task, {})} | overrides
     # The full budget's Q1 protocol (each task's own episode length), on the validation seeds.
     budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes)
     seeds = range(VALIDATION_SEED, VALIDATION_SEED + args.episodes)
