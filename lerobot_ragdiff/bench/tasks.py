@@ -31,8 +31,10 @@ POLICY_FLAGS = {
 # defaults (attn_scale 1, value_scale 0.3).
 GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     # Chosen on run E's 4,000-step base (80 validation episodes): every point tried cost some success,
-    # the light ones alike (0.65-0.66 against DP's 0.71), and this one lowered the force rate most.
-    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.1},
+    # the light ones alike (0.65-0.66 against DP's 0.71), and value 0.1 lowered the force rate most.
+    # The afford cost is in m^2 (depth inside the patch, squared): at lambda_afford 1 its gradient was
+    # about a thousandth of the force term's and moved nothing; at 3000 it lowered the afford rate.
+    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
     # With 15 executed actions per chunk (below), I-Atten at 0.3 and value guidance at 0.1 cost
     # ShelfCleaning success on validation; 0 / 0.03 kept DP's success.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.03},
