@@ -54,13 +54,26 @@ def test_lerobot_eval_runs_the_checkpoint_on_pusht(trained_checkpoint, tmp_path)
 @pytest.mark.slow
 def test_torchrun_two_processes_double_the_effective_batch(pusht_dataset, tmp_path):
     repo_id, root = pusht_dataset
+
+    def train(out):
+        # --standalone: a rendezvous store on a free port (the default fixed port 29500 may be taken);
+        # gloo on the loopback interface, so the hostname's resolution does not matter.
+        return run_cli([str(VENV_BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "-m",
+                        "lerobot.scripts.lerobot_train", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+                        *TINY_POLICY_FLAGS, *TRAIN_FLAGS, f"--output_dir={out}"], cwd=tmp_path, timeout=240,
+                       extra_env={"GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1"})
+
     out = tmp_path / "ddp"
-    # --standalone: a rendezvous store on a free port (the default fixed port 29500 may be taken);
-    # gloo on the loopback interface, so the hostname's resolution does not matter.
-    proc = run_cli([str(VENV_BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "-m",
-                    "lerobot.scripts.lerobot_train", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
-                    *TINY_POLICY_FLAGS, *TRAIN_FLAGS, f"--output_dir={out}"], cwd=tmp_path, timeout=240,
-                   extra_env={"GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1"})
+    try:
+        proc = train(out)
+    except AssertionError as err:
+        # Once in five runs on 2026-12-16 the job hung after rank 0 had logged "End of training" and
+        # written the checkpoint (accelerate's closing barrier and teardown follow) until the timeout.
+        # That one hang gets one more try; a hang anywhere else, or twice, still fails.
+        if "timed out" not in str(err) or "End of training" not in str(err):
+            raise
+        out = tmp_path / "ddp_again"
+        proc = train(out)
     log = proc.stdout + proc.stderr
     assert "Effective batch size: 4 x 2 = 8" in log
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
