@@ -32,8 +32,8 @@ POLICY_FLAGS = {
 GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     # Chosen on run E's 4,000-step base (80 validation episodes): every point tried cost some success,
     # the light ones alike (0.65-0.66 against DP's 0.71), and value 0.1 lowered the force rate most.
-    # The afford cost is in m^2 (depth inside the patch, squared): at lambda_afford 1 its gradient was
-    # about a thousandth of the force term's and moved nothing; at 3000 it lowered the afford rate.
+    # The afford cost is in m^2 (depth inside the patch, squared): 1 cm inside costs 1e-4 per step where
+    # 1 N over the limit costs 1, and at lambda_afford 1 it moved nothing; 3000 lowered the afford rate.
     "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
     # With 15 executed actions per chunk (below), I-Atten at 0.3 and value guidance at 0.1 cost
     # ShelfCleaning success on validation; 0 / 0.03 kept DP's success.
@@ -108,7 +108,7 @@ BUDGETS = {
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
     # The docs' table. Training runs at about 1 step/s on 2 CPU cores with two loader workers
     # (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
-    # session. The docs' figures (runs D and E) come from bases trained with these entries:
+    # session. The docs' figures (runs D and G) come from bases trained with these entries:
     # ShelfCleaning's and Serving's in run B, MedicineHandover's and DrinkFetching's in run C, PushT's
     # in run D, BedBathing's (4,000 steps, chosen on validation episodes) in run E.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)

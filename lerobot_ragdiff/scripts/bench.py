@@ -151,12 +151,10 @@ def main():
 
     try:
         bench()
-    except ParsingError as err:
+    except (ParsingError, ValueError, StageError) as err:  # bad flags, a failed stage: one line (and its log)
         # draccus wraps BenchConfig's own check in "Couldn't instantiate class ..."; say the check's words.
-        while err.__cause__ is not None:
+        while isinstance(err, ParsingError) and err.__cause__ is not None:
             err = err.__cause__
-        sys.exit(f"lerobot-ragdiff-bench: error: {err}")
-    except (ValueError, StageError) as err:  # a failed stage: one line naming the problem (and its log)
         sys.exit(f"lerobot-ragdiff-bench: error: {err}")
 
 
