@@ -35,12 +35,14 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     # The afford cost is in m^2 (depth inside the patch, squared): 1 cm inside costs 1e-4 per step where
     # 1 N over the limit costs 1, and at lambda_afford 1 it moved nothing; 3000 lowered the afford rate.
     "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
-    # With 15 executed actions per chunk (below), I-Atten at 0.3 and value guidance at 0.1 cost
-    # ShelfCleaning success on validation; 0 / 0.03 kept DP's success.
-    "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.03},
+    # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
+    # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
+    # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30.
+    "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
     # I-Atten raised the afford rate at the scales tried (a careful snippet puts the dish clear of
-    # another episode's line of sight). Margin: the dish hangs up to about 12 cm from the tool.
-    "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12},
+    # another episode's line of sight). Margin: the dish hangs up to about 12 cm from the tool. At
+    # lambda_afford 1 the afford rate barely moved (0.09 against DP's 0.11); from 30 up it was 0.00.
+    "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12, "lambda_afford": 30.0},
     # The goal cost is in m^2 (mean over the chunk): at lambda_goal 1 it moved nothing. A constant
     # schedule: which drink to go for is decided in the early denoising steps. I-Atten cost success.
     "DrinkFetching-v0": {"attn_scale": 0.0, "lambda_goal": 300.0, "value_schedule": "constant"},
