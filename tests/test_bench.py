@@ -10,7 +10,7 @@ import torch
 from conftest import VENV_BIN, run_cli
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
-from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise
+from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise, write_report
 from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, TASK_GUIDANCE, TASKS,
                                          eval_overrides, parse_modes, parse_tasks)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
@@ -73,6 +73,16 @@ def test_report_arithmetic_and_table_layout(tmp_path):
     assert "| RAG-Diff | 0.50 ± 0.00 | 0.25 ± 0.00 | 0.00 ± 0.00 |" in table
     assert "| RAG-Diff | 0.67 | 0.50 | 1.00 |" in table  # language: all, can, juice box
     assert plot_language([lang], tmp_path / "language.png") and plot_q2([q2], tmp_path / "q2.png")
+
+
+def test_report_of_a_language_only_run_writes_only_its_own_plot(tmp_path):
+    store = CellStore(tmp_path)
+    store.save({"task": "DrinkFetching-v0", "protocol": "language", "mode": "dp",
+                "episodes": [_episode(True, 0, 0, instruction="Bring me the can.", drink="can")]})
+    written = write_report(store, tmp_path, BUDGETS["full"])
+    assert sorted(p.name for p in written) == ["language.png", "results.json", "table.md"]
+    assert all(p.exists() for p in written) and not (tmp_path / "q1_bars.png").exists()
+    assert "| DP | 1.00 | 1.00 |" in (tmp_path / "table.md").read_text()
 
 
 def test_validated_eval_overrides_are_valid_config_overrides():

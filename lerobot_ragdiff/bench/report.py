@@ -210,10 +210,12 @@ def _save(fig, path: Path, dpi: int = 100) -> None:
     plt.close(fig)
 
 
-def plot_q1_bars(cells: list[dict], path: Path) -> None:
+def plot_q1_bars(cells: list[dict], path: Path) -> bool:
     plt = _plt()
     q1 = {(c["task"], c["mode"]): summarise(c) for c in cells if c["protocol"] == "q1"}
     tasks = [t for t in TASKS if any(k[0] == t for k in q1)]
+    if not tasks:  # e.g. a run of the language protocol only
+        return False
     fig, axes = plt.subplots(len(tasks), 3, figsize=(13, 2.6 * len(tasks)), squeeze=False)
     for row, task in zip(axes, tasks, strict=True):
         modes = [m for m in MODES if (task, m) in q1]
@@ -226,6 +228,7 @@ def plot_q1_bars(cells: list[dict], path: Path) -> None:
             ax.tick_params(axis="x", rotation=40, labelsize=7)
     fig.suptitle("Q1, constant preferences: mean ± std over episodes (grey DP, orange baselines, green ours)")
     _save(fig, path)
+    return True
 
 
 def _draw_regions(ax, regions) -> None:
@@ -246,7 +249,7 @@ def _draw_regions(ax, regions) -> None:
             ax.add_patch(plt.Polygon(corners, color="r", alpha=0.25))
 
 
-def plot_trajectories_and_forces(cells: list[dict], path: Path) -> None:
+def plot_trajectories_and_forces(cells: list[dict], path: Path) -> bool:
     """Per task, the first Q1 episode of DP and RAG-Diff: path (top view) over the region to avoid, and
     contact force against the user's threshold."""
     from ..evaluation import make_env
@@ -255,7 +258,7 @@ def plot_trajectories_and_forces(cells: list[dict], path: Path) -> None:
     q1 = {(c["task"], c["mode"]): c for c in cells if c["protocol"] == "q1"}
     tasks = [t for t in TASKS if (t, "dp") in q1 and (t, "ragdiff") in q1]
     if not tasks:
-        return
+        return False
     fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 3.4 * len(tasks)), squeeze=False)
     for (ax_path, ax_force), task in zip(axes, tasks, strict=True):
         env = make_env(make_env_config(task))
@@ -281,6 +284,7 @@ def plot_trajectories_and_forces(cells: list[dict], path: Path) -> None:
         ax_path.legend(fontsize=7)
         ax_force.legend(fontsize=7)
     _save(fig, path, dpi=95)
+    return True
 
 
 def plot_q2(cells: list[dict], path: Path) -> bool:
@@ -357,12 +361,12 @@ def write_report(store: CellStore, out: Path, budget: Budget) -> list[Path]:
         raise ValueError(f"No finished benchmark cells under {out}")
     results = {"budget": budget.name, "written": time.strftime("%Y-%m-%d %H:%M:%S"),
                "cells": [c | {"summary": summarise(c)} for c in cells]}
-    written = [out / "results.json", out / "table.md", out / "q1_bars.png", out / "trajectories_forces.png"]
+    written = [out / "results.json", out / "table.md"]
     written[0].write_text(json.dumps(results, default=float))
     written[1].write_text(markdown_tables(cells, budget))
-    plot_q1_bars(cells, written[2])
-    plot_trajectories_and_forces(cells, written[3])
-    for name, fn in (("q2_compliance.png", plot_q2), ("sensitivity.png", plot_sensitivity),
+    # Each plot is written only where the run has its cells (a run may hold one protocol only).
+    for name, fn in (("q1_bars.png", plot_q1_bars), ("trajectories_forces.png", plot_trajectories_and_forces),
+                     ("q2_compliance.png", plot_q2), ("sensitivity.png", plot_sensitivity),
                      ("language.png", plot_language)):
         if fn(cells, out / name):
             written.append(out / name)

@@ -45,7 +45,8 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12, "lambda_afford": 30.0},
     # The goal cost is in m^2 (mean over the chunk): at lambda_goal 1 it moved nothing. A constant
     # schedule: which drink to go for is decided in the early denoising steps. I-Atten cost success.
-    "DrinkFetching-v0": {"attn_scale": 0.0, "lambda_goal": 300.0, "value_schedule": "constant"},
+    # On run I's 8,000-step base, 3000 kept DP's success (300: one episode of 40 less; value_scale 1: none).
+    "DrinkFetching-v0": {"attn_scale": 0.0, "lambda_goal": 3000.0, "value_schedule": "constant"},
 }
 
 
@@ -108,11 +109,11 @@ BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
-    # The docs' table. Training runs at about 1 step/s on 2 CPU cores with two loader workers
-    # (LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
-    # session. The docs' figures (runs D and G) come from bases trained with these entries:
-    # ShelfCleaning's and Serving's in run B, MedicineHandover's and DrinkFetching's in run C, PushT's
-    # in run D, BedBathing's (4,000 steps, chosen on validation episodes) in run E.
+    # The docs' table. Training runs at 2-3 steps/s on 2 CPU cores with two loader workers (run H;
+    # LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
+    # session. The docs' figures (runs D, G, H and I) come from bases trained with these entries:
+    # MedicineHandover's in run C, PushT's in run D, BedBathing's (4,000 steps, chosen on validation
+    # episodes) in run E, ShelfCleaning's and Serving's in run H, DrinkFetching's (8,000 steps) in run I.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
@@ -121,7 +122,7 @@ BUDGETS = {
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),
                                      ("Serving-v0", 2500), ("MedicineHandover-v0", 5000),
-                                     ("DrinkFetching-v0", 4000))),
+                                     ("DrinkFetching-v0", 8000))),
 }
 
 
