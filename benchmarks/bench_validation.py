@@ -7,6 +7,7 @@ was chosen.
         --run=outputs/bench_full --modes=dp,ragdiff --episodes=12 \
         --overrides='{"guidance.attn_scale": 0.3, "guidance.value_scale": 0.1}'
 
+`--protocol=language` (DrinkFetching) runs the language protocol on the same seeds instead of Q1.
 `--overrides` are policy config overrides applied on top of the task's EVAL_N_ACTION_STEPS and
 GUIDANCE_SCALES (pass `--defaults` to start from the checkpoint's own scales instead). Prints one line
 per mode.
@@ -42,6 +43,7 @@ def main() -> None:
                              "(e.g. an intermediate one, checkpoints/002000/pretrained_model)")
     parser.add_argument("--modes", default="dp,ragdiff")
     parser.add_argument("--episodes", type=int, default=12)
+    parser.add_argument("--protocol", choices=("q1", "language"), default="q1")
     parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
     parser.add_argument("--defaults", action="store_true", help="ignore the task's GUIDANCE_SCALES")
     args = parser.parse_args()
@@ -57,16 +59,19 @@ def main() -> None:
     if args.defaults:  # the checkpoint's own values of the scales the task's GUIDANCE_SCALES sets
         saved = json.loads((pipeline.checkpoint / "config.json").read_text())["guidance"]
         overrides = {f"guidance.{name}": saved[name] for name in tasks.GUIDANCE_SCALES.get(task, {})} | overrides
-    # The full budget's Q1 protocol (each task's own episode length), on the validation seeds.
-    budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes)
+    if args.protocol == "language" and task != tasks.LANGUAGE_TASK:
+        raise SystemExit(f"--protocol=language is {tasks.LANGUAGE_TASK}'s only, not {task}'s")
+    # The full budget's protocol (each task's own episode length), on the validation seeds.
+    budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes, language_episodes=args.episodes)
     seeds = range(VALIDATION_SEED, VALIDATION_SEED + args.episodes)
+    run = protocols.RUNNERS[args.protocol]
     for mode in modes:
         start = time.time()
-        episodes = protocols.run_q1(task, mode, pipeline.checkpoint, pipeline.memory_root, budget,
-                                    first_seed=VALIDATION_SEED, **overrides)
+        episodes = run(task, mode, pipeline.checkpoint, pipeline.memory_root, budget,
+                       first_seed=VALIDATION_SEED, **overrides)
         mean = {k: float(np.mean([e[k] for e in episodes]))
                 for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
-        print(f"{task} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
+        print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
               f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
               f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}  "
               f"({args.episodes} episodes, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",

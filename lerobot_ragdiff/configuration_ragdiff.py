@@ -48,7 +48,11 @@ class GuidanceConfig:
             "the object at `observation.environment_state` dims choice_targets[c]", read from the current
             observation. A retrieved "the juice box" then guides towards where the juice box is now,
             not where it stood in the remembered demonstration (whose goal and regions are dropped).
-            E.g. DrinkFetching: {"0": [0, 1, 2], "1": [3, 4, 5]} (can, juice box).
+            E.g. DrinkFetching: {"0": [0, 1], "1": [3, 4]} (the can's and the juice box's x, y).
+        choice_done: when a choice is achieved: choice c is done once `observation.environment_state`
+            dim choice_done[c] is >= 0.5. From then on a preference with that choice keeps its force
+            limit and regions but drops its goal, since a goal says where to reach, not where to stay
+            (DrinkFetching: {"0": 6, "1": 7}, the held flags; a goal at the drink would hold it down).
     """
 
     attn_scale: float = 1.0
@@ -71,6 +75,7 @@ class GuidanceConfig:
     preference_codec: str = "auto"
     preference: dict | None = None
     choice_targets: dict | None = None
+    choice_done: dict | None = None
 
     def validate(self) -> None:
         for name in ("attn_schedule", "value_schedule", "cg_schedule"):
@@ -100,6 +105,12 @@ class GuidanceConfig:
                                  f"list of environment-state indices. Got {choice!r}: {dims!r}.")
         if self.choice_targets:  # JSON keys are strings; so are Python callers' after this
             self.choice_targets = {str(k): list(v) for k, v in self.choice_targets.items()}
+        for choice, dim in (self.choice_done or {}).items():
+            if not str(choice).isdigit() or isinstance(dim, bool) or not isinstance(dim, int) or dim < 0:
+                raise ValueError("`guidance.choice_done` maps a choice (a non-negative integer) to one "
+                                 f"environment-state index. Got {choice!r}: {dim!r}.")
+        if self.choice_done:
+            self.choice_done = {str(k): v for k, v in self.choice_done.items()}
         from .preferences import Preference
 
         for name in ("train_constraint", "preference"):

@@ -6,6 +6,7 @@ the cross-attention memory (context tokens C, optionally with retrieved prompt t
 on the denoising step and its keys/values are computed once per action chunk (`memory_kv`).
 """
 
+import dataclasses
 from collections import deque
 
 import einops
@@ -228,7 +229,8 @@ class RagDiffPolicy(PreTrainedPolicy):
         shapes[ACTION] = self.config.action_feature.shape
         memory.check_compatible(window_encoder.name, window_encoder.fingerprint, shapes)
         self._memory = memory
-        self._encoders = (window_encoder, make_text_encoder(self.config.memory, window_encoder))
+        previous = self._encoders[1] if self._encoders is not None else None
+        self._encoders = (window_encoder, make_text_encoder(self.config.memory, window_encoder, previous))
 
     def _raw_window(self, window: dict[str, Tensor]) -> dict[str, Tensor]:
         """Normalised window (as the model sees it) -> physical units (as the memory stores it)."""
@@ -383,6 +385,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         for i, stated in self._stated.items():  # an explicit statement takes priority
             if i < batch:
                 preferences[i] = stated if preferences[i] is None else preferences[i].merged_with(stated)
+        preferences = self._without_reached_goals(preferences, window)
         state = self._state_features(window)
         guidance = ChunkGuidance()
         if "attn" in terms:
@@ -407,7 +410,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         targets = self.config.guidance.choice_targets
         if not targets or OBS_ENV_STATE not in window:
             return preferences
-        env_state = self.stats.unnormalize(window[OBS_ENV_STATE][:, -1], OBS_ENV_STATE)
+        env_state = self._current_env_state(window)
         out = []
         for i, pref in enumerate(preferences):
             dims = targets.get(str(pref.choice)) if pref is not None and pref.choice is not None else None
@@ -421,6 +424,28 @@ class RagDiffPolicy(PreTrainedPolicy):
             out.append(Preference(force_threshold=pref.force_threshold, goal=goal, choice=pref.choice,
                                   instruction=pref.instruction))
         return out
+
+    def _without_reached_goals(self, preferences: list[Preference | None], window: dict[str, Tensor]) -> list:
+        """Preferences whose choice is done (`guidance.choice_done`, e.g. the drink is held) lose their
+        goal: it said where to reach, and pulling back to it would keep the arm from going on (lifting)."""
+        done = self.config.guidance.choice_done
+        if not done or OBS_ENV_STATE not in window:
+            return preferences
+        env_state = self._current_env_state(window)
+        out = []
+        for i, pref in enumerate(preferences):
+            dim = done.get(str(pref.choice)) if pref is not None and pref.choice is not None else None
+            if dim is not None and dim >= env_state.shape[-1]:
+                raise ValueError(f"guidance.choice_done[{pref.choice}] = {dim} is out of range for a "
+                                 f"{env_state.shape[-1]}-dim observation.environment_state")
+            if dim is not None and pref.goal is not None and float(env_state[i, dim]) >= 0.5:
+                pref = dataclasses.replace(pref, goal=None)
+            out.append(pref)
+        return out
+
+    def _current_env_state(self, window: dict[str, Tensor]) -> Tensor:
+        """The latest observation.environment_state of the window, in physical units (B, D)."""
+        return self.stats.unnormalize(window[OBS_ENV_STATE][:, -1], OBS_ENV_STATE)
 
     # --- run-time preferences ------------------------------------------------------------------------------
     def _observe_stated(self, vectors: Tensor) -> bool:

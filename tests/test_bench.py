@@ -93,7 +93,8 @@ def test_validated_eval_overrides_are_valid_config_overrides():
         scales = GUIDANCE_SCALES.get(task, {})
         GuidanceConfig(**scales).validate()  # every name is a GuidanceConfig field, every value valid
         executed = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
-        assert eval_overrides(task) == executed | {f"guidance.{k}": v for k, v in scales.items()}
+        settings = scales | TASK_GUIDANCE.get(task, {})
+        assert eval_overrides(task) == executed | {f"guidance.{k}": v for k, v in settings.items()}
         # The benchmark's base (POLICY_FLAGS, default horizon) accepts the executed-action count.
         RagDiffConfig(**POLICY_FLAGS, **executed, pretrained_backbone_weights=None)
     with pytest.raises(ValueError, match="n_action_steps"):
@@ -102,7 +103,7 @@ def test_validated_eval_overrides_are_valid_config_overrides():
         GuidanceConfig(**settings).validate()
 
 
-def test_drink_choice_targets_are_the_drinks_positions_in_the_env_state():
+def test_drink_choice_targets_are_the_drinks_positions_and_choice_done_their_held_flags():
     import gymnasium as gym
 
     import gym_caregiving  # noqa: F401
@@ -110,8 +111,14 @@ def test_drink_choice_targets_are_the_drinks_positions_in_the_env_state():
     env = gym.make("gym_caregiving/DrinkFetching-v0", obs_type="state", disable_env_checker=True)
     obs, _ = env.reset(seed=0)
     targets = TASK_GUIDANCE["DrinkFetching-v0"]["choice_targets"]
+    done = TASK_GUIDANCE["DrinkFetching-v0"]["choice_done"]
     for choice, drink in enumerate(("can", "juice_box")):
         np.testing.assert_allclose(obs["environment_state"][targets[str(choice)]], env.unwrapped.body_pos(drink)[:2])
+        assert obs["environment_state"][done[str(choice)]] == 0.0
+        env.unwrapped._attach(drink)  # held: its flag, and only its, is set
+        state = env.unwrapped._env_state()
+        assert state[done[str(choice)]] == 1.0 and state[done[str(1 - choice)]] == 0.0
+        env.unwrapped._release()
     env.close()
 
 
@@ -180,6 +187,43 @@ def test_choice_targets_put_the_goal_where_the_chosen_object_is_now():
     cfg.guidance.choice_targets = {"1": [3, 4, 9]}
     with pytest.raises(ValueError, match="out of range"):
         policy._in_current_scene([remembered], window)
+
+
+def test_choice_done_drops_the_goal_once_the_chosen_object_is_held():
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
+    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+
+    cfg = RagDiffConfig(
+        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
+        pretrained_backbone_weights=None, crop_shape=None,
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
+                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (3,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    cfg.guidance.choice_done = {0: 1, 1: 2}
+    cfg.guidance.validate()
+    assert cfg.guidance.choice_done == {"0": 1, "1": 2}
+    for bad in ({"x": 1}, {"0": -1}, {"0": [1]}, {"0": True}):
+        wrong = RagDiffConfig().guidance
+        wrong.choice_done = bad
+        with pytest.raises(ValueError, match="choice_done"):
+            wrong.validate()
+    stats = {"observation.environment_state": {"min": torch.zeros(3), "max": torch.ones(3)},
+             "observation.state": {"min": torch.zeros(3), "max": torch.ones(3)},
+             "action": {"min": torch.zeros(4), "max": torch.ones(4)}}
+    policy = RagDiffPolicy(cfg, dataset_stats=stats)
+    env_state = torch.tensor([[0.3, 1.0, 0.0], [0.3, 0.0, 0.0]])  # row 0 holds object 0, row 1 nothing
+    window = {"observation.environment_state": (env_state * 2 - 1)[:, None].repeat(1, 2, 1)}  # MIN_MAX to [-1, 1]
+    fetch = Preference(force_threshold=5, goal=(0.5, 0.5), choice=0)
+    held, reaching = policy._without_reached_goals([fetch, fetch], window)
+    assert held == Preference(force_threshold=5, choice=0)  # the goal is gone, the force limit stays
+    assert reaching == fetch
+    other = Preference(goal=(0.5, 0.5), choice=1)  # object 1 is not held: its goal stays
+    assert policy._without_reached_goals([other, None], window) == [other, None]
+    cfg.guidance.choice_done = {"0": 7}
+    with pytest.raises(ValueError, match="out of range"):
+        policy._without_reached_goals([fetch, None], window)
 
 
 @pytest.mark.slow

@@ -81,6 +81,18 @@ def test_language_query_retrieves_the_entries_of_that_instruction(tmp_path):
     result = memory.query_text(text.encode_texts(["bring me the soda can"]), top_n=3)
     assert all(instructions[i] == "bring me the soda can" for i in result.indices[0])
     assert memory.preferences[result.indices[0, 0]].goal == (1.0, 0.0, 0.5)
+    # Re-attaching a memory (the benchmark does it every episode) keeps the loaded text model.
+    from types import SimpleNamespace
+
+    from lerobot_ragdiff.memory.encoders import make_text_encoder
+
+    cfg = SimpleNamespace(text_encoder=str(tmp_path))
+    assert make_text_encoder(cfg, None, previous=text) is text
+    other = tmp_path / "other"
+    BertModel(BertConfig(vocab_size=vocab_size, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                         intermediate_size=64, max_position_embeddings=16)).save_pretrained(other)
+    write_tokenizer(other)
+    assert make_text_encoder(SimpleNamespace(text_encoder=str(other)), None, previous=text).fingerprint == str(other)
 
 
 def test_memory_loads_from_a_hub_style_snapshot_folder(tmp_path):

@@ -27,8 +27,6 @@ from .tasks import LANGUAGE_TASK, MEMORY_MODES, PUSHT, Budget, eval_overrides, m
 PROTOCOLS = ("q1", "q2", "language")
 Q1_SEED, Q2_SEED, LANGUAGE_SEED = 1000, 2000, 3000
 TRIALS = 3
-# DrinkFetching's environment state: can position (0-2), juice-box position (3-5).
-DRINK_TARGETS = {"0": [0, 1, 2], "1": [3, 4, 5]}
 
 
 def protocols_for(task: str) -> tuple[str, ...]:
@@ -155,19 +153,21 @@ def run_q2(task, mode, checkpoint, memory_root, budget, progress=None) -> list[d
     return episodes
 
 
-def run_language(task, mode, checkpoint, memory_root, budget, progress=None) -> list[dict]:
+def run_language(task, mode, checkpoint, memory_root, budget, progress=None, first_seed: int = LANGUAGE_SEED,
+                 **overrides) -> list[dict]:
+    """The remembered drink guides through the task's `guidance.choice_targets` (TASK_GUIDANCE, via
+    `eval_overrides`). `first_seed` / `overrides`: as for `run_q1`."""
     env_cfg = make_env_config(task, preference_mode="hidden", **_episode_length(task, budget))
     env = make_env(env_cfg)
-    overrides = {"guidance.choice_targets": DRINK_TARGETS}
     if mode in MEMORY_MODES:
-        overrides["memory.text_encoder"] = "minilm"  # retrieve by the instruction's text embedding
+        overrides = {"memory.text_encoder": "minilm"} | overrides  # retrieve by the instruction's text embedding
     runner = make_runner(task, checkpoint, env_cfg, mode, None, **overrides)
 
     def drink(env) -> dict:
         user = env.unwrapped.user
         return {"instruction": user.instruction, "choice": int(user.choice), "drink": env.unwrapped.target_drink}
 
-    seeds = range(LANGUAGE_SEED, LANGUAGE_SEED + budget.language_episodes)
+    seeds = range(first_seed, first_seed + budget.language_episodes)
     return run_episodes(runner, env, mode, memory_root, seeds, progress, extra=drink)
 
 

@@ -51,10 +51,13 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
 
 
 # Guidance settings that follow from a task's observation layout (not tuned), given to `lerobot-train`
-# so the checkpoint carries them. DrinkFetching's choice c (0 can, 1 juice box) is the drink at
-# observation.environment_state dims [3c, 3c+1]: a remembered choice becomes a goal at that drink's
-# current x, y (its height is left to the base: the body origin sits at the table).
-TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [0, 1], "1": [3, 4]}}}
+# so the checkpoint carries them, and applied at evaluation too (`eval_overrides`), so a checkpoint
+# trained before an entry existed is evaluated with it. DrinkFetching's choice c (0 can, 1 juice box)
+# is the drink at observation.environment_state dims [3c, 3c+1]: a remembered choice becomes a goal at
+# that drink's current x, y (its height is left to the base: the body origin sits at the table). Dims
+# 6 and 7 are the held flags: once the chosen drink is held, its goal is dropped so the arm can lift.
+TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [0, 1], "1": [3, 4]},
+                                                       "choice_done": {"0": 6, "1": 7}}}
 
 
 # Actions executed per sampled chunk at evaluation, for every sampler mode (training never reads it).
@@ -66,10 +69,11 @@ EVAL_N_ACTION_STEPS: dict[str, int] = {task: 15 for task in CAREGIVING_TASKS}
 
 
 def eval_overrides(task: str) -> dict[str, float | str | int]:
-    """PolicyRunner config overrides of `task` at evaluation: its executed actions per chunk and its
-    `--policy.guidance.*` scales."""
+    """PolicyRunner config overrides of `task` at evaluation: its executed actions per chunk, its
+    `--policy.guidance.*` scales and its TASK_GUIDANCE settings."""
     steps = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
-    return steps | {f"guidance.{name}": value for name, value in GUIDANCE_SCALES.get(task, {}).items()}
+    guidance = GUIDANCE_SCALES.get(task, {}) | TASK_GUIDANCE.get(task, {})
+    return steps | {f"guidance.{name}": value for name, value in guidance.items()}
 
 
 # Frames the expert keeps acting after success when recording a task's demonstrations. Handover
