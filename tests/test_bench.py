@@ -113,7 +113,7 @@ def test_drink_choice_targets_are_the_drinks_positions_and_choice_done_their_hel
     targets = TASK_GUIDANCE["DrinkFetching-v0"]["choice_targets"]
     done = TASK_GUIDANCE["DrinkFetching-v0"]["choice_done"]
     for choice, drink in enumerate(("can", "juice_box")):
-        np.testing.assert_allclose(obs["environment_state"][targets[str(choice)]], env.unwrapped.body_pos(drink)[:2])
+        np.testing.assert_allclose(obs["environment_state"][targets[str(choice)]], env.unwrapped.body_pos(drink))
         assert obs["environment_state"][done[str(choice)]] == 0.0
         env.unwrapped._attach(drink)  # held: its flag, and only its, is set
         state = env.unwrapped._env_state()

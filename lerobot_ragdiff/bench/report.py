@@ -350,7 +350,9 @@ def plot_language(cells: list[dict], path: Path) -> bool:
     ax.set_xticks(np.arange(len(modes)) + width * (len(drinks) - 1) / 2, [LABELS[m] for m in modes], rotation=30)
     ax.set_ylabel("success")
     ax.set_title("DrinkFetching: guidance by language (nothing stated)")
-    ax.legend(fontsize=8)
+    ax.set_ylim(0, 1.3)  # headroom: the legend sits above bars that reach 1
+    ax.set_yticks(np.linspace(0, 1, 6))
+    ax.legend(fontsize=8, loc="upper center", ncol=len(drinks))
     _save(fig, path)
     return True
 

@@ -45,18 +45,21 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12, "lambda_afford": 30.0},
     # The goal cost is in m^2 (mean over the chunk): at lambda_goal 1 it moved nothing. A constant
     # schedule: which drink to go for is decided in the early denoising steps. I-Atten cost success.
-    # On run I's 8,000-step base, 3000 kept DP's success (300: one episode of 40 less; value_scale 1: none).
-    "DrinkFetching-v0": {"attn_scale": 0.0, "lambda_goal": 3000.0, "value_schedule": "constant"},
+    # On run I's 8,000-step base, with the goal dropped once the drink is held (choice_done, run J),
+    # value 1.5 gave Q1 0.75 against DP's 0.28 (40 episodes); success peaks sharply there (1: 0.53,
+    # 2: 0.60, 3: 0.25, 0.3: 0.33). Without choice_done value 1 had given 0.00 (lambda_goal 300).
+    "DrinkFetching-v0": {"attn_scale": 0.0, "value_scale": 1.5, "lambda_goal": 3000.0, "value_schedule": "constant"},
 }
 
 
 # Guidance settings that follow from a task's observation layout (not tuned), given to `lerobot-train`
 # so the checkpoint carries them, and applied at evaluation too (`eval_overrides`), so a checkpoint
 # trained before an entry existed is evaluated with it. DrinkFetching's choice c (0 can, 1 juice box)
-# is the drink at observation.environment_state dims [3c, 3c+1]: a remembered choice becomes a goal at
-# that drink's current x, y (its height is left to the base: the body origin sits at the table). Dims
-# 6 and 7 are the held flags: once the chosen drink is held, its goal is dropped so the arm can lift.
-TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [0, 1], "1": [3, 4]},
+# is the drink at observation.environment_state dims 3c..3c+2: a remembered choice becomes a goal at
+# that drink's current position (its body origin, at the table top, which brings the gripper down to
+# the drink). Dims 6 and 7 are the held flags: once the chosen drink is held, its goal is dropped so
+# the arm can lift it. On validation episodes (language, value 1.5) x, y only gave 0.38, x, y, z 0.72.
+TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [0, 1, 2], "1": [3, 4, 5]},
                                                        "choice_done": {"0": 6, "1": 7}}}
 
 
