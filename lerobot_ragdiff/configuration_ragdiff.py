@@ -48,7 +48,7 @@ class GuidanceConfig:
             "the object at `observation.environment_state` dims choice_targets[c]", read from the current
             observation. A retrieved "the juice box" then guides towards where the juice box is now,
             not where it stood in the remembered demonstration (whose goal and regions are dropped).
-            E.g. DrinkFetching: {"0": [0, 1], "1": [3, 4]} (the can's and the juice box's x, y).
+            E.g. DrinkFetching: {"0": [0, 1, 2], "1": [3, 4, 5]} (the can's and the juice box's positions).
         choice_done: when a choice is achieved: choice c is done once `observation.environment_state`
             dim choice_done[c] is >= 0.5. From then on a preference with that choice keeps its force
             limit and regions but drops its goal, since a goal says where to reach, not where to stay

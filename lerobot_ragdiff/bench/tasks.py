@@ -52,7 +52,7 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
 }
 
 
-# Guidance settings that follow from a task's observation layout (not tuned), given to `lerobot-train`
+# Guidance settings that follow from a task's observation layout, given to `lerobot-train`
 # so the checkpoint carries them, and applied at evaluation too (`eval_overrides`), so a checkpoint
 # trained before an entry existed is evaluated with it. DrinkFetching's choice c (0 can, 1 juice box)
 # is the drink at observation.environment_state dims 3c..3c+2: a remembered choice becomes a goal at
