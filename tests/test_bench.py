@@ -82,7 +82,9 @@ def test_report_of_a_language_only_run_writes_only_its_own_plot(tmp_path):
     written = write_report(store, tmp_path, BUDGETS["full"])
     assert sorted(p.name for p in written) == ["language.png", "results.json", "table.md"]
     assert all(p.exists() for p in written) and not (tmp_path / "q1_bars.png").exists()
-    assert "| DP | 1.00 | 1.00 |" in (tmp_path / "table.md").read_text()
+    table = (tmp_path / "table.md").read_text()
+    assert "| DP | 1.00 | 1.00 |" in table and "## Q1" not in table  # no empty Q1 table
+    assert table.startswith("## Guidance by language")
 
 
 def test_validated_eval_overrides_are_valid_config_overrides():

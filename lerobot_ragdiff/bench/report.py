@@ -138,18 +138,21 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
     idx = _index(cells)
     tasks = [t for t in TASKS if any(k[0] == t for k in idx)]
     modes = [m for m in MODES if any(k[2] == m for k in idx)]
-    lines = [f"## Q1: constant preferences (budget `{budget.name}`)", "",
-             "Success ↑ (PushT: max goal coverage, Diffusion Policy's score), force- and afford-violation "
-             "rates ↓; mean ± std over episodes.", ""]
-    header = ["Method"] + [f"{task_slug(t)} {m}" for t in tasks for m in ("Succ", "Force", "Afford")]
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for mode in modes:
-        row = [LABELS[mode]]
-        for t in tasks:
-            cell = idx.get((t, "q1", mode))
-            s = summarise(cell) if cell else {}
-            row += [_fmt(s.get(m, {})) for m in METRICS]
-        lines.append("| " + " | ".join(row) + " |")
+    lines = []
+    q1_tasks = [t for t in tasks if any(k[:2] == (t, "q1") for k in idx)]
+    if q1_tasks:
+        lines += [f"## Q1: constant preferences (budget `{budget.name}`)", "",
+                  "Success ↑ (PushT: max goal coverage, Diffusion Policy's score), force- and afford-violation "
+                  "rates ↓; mean ± std over episodes.", ""]
+        header = ["Method"] + [f"{task_slug(t)} {m}" for t in q1_tasks for m in ("Succ", "Force", "Afford")]
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for mode in modes:
+            row = [LABELS[mode]]
+            for t in q1_tasks:
+                cell = idx.get((t, "q1", mode))
+                s = summarise(cell) if cell else {}
+                row += [_fmt(s.get(m, {})) for m in METRICS]
+            lines.append("| " + " | ".join(row) + " |")
     q2_tasks = [t for t in tasks if any(k[:2] == (t, "q2") for k in idx)]
     if q2_tasks:
         lines += ["", "## Q2: changing preferences", "",
@@ -191,7 +194,7 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
     checks = target_checks(cells)
     if checks:
         lines += ["", "## Targets", "", *checks]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines).lstrip("\n") + "\n"  # a run without Q1 cells starts at its next section
 
 
 def _plt():
