@@ -296,7 +296,8 @@ def plot_q2(cells: list[dict], path: Path) -> bool:
     tasks = [t for t in TASKS if any(k[0] == t for k in q2)]
     if not tasks:
         return False
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    # At least 6.5 in wide: the suptitle is cut off on a one-task figure otherwise.
+    fig, axes = plt.subplots(1, len(tasks), figsize=(max(6.5, 4.2 * len(tasks)), 3.4), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         for mode in [m for m in MODES if (task, m) in q2]:
             s = q2[(task, mode)]
