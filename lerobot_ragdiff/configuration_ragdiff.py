@@ -53,6 +53,7 @@ class GuidanceConfig:
             dim choice_done[c] is >= 0.5. From then on a preference with that choice keeps its force
             limit and regions but drops its goal, since a goal says where to reach, not where to stay
             (DrinkFetching: {"0": 6, "1": 7}, the held flags; a goal at the drink would hold it down).
+            A chunk guided to such a goal is replanned at the step the flag is set.
     """
 
     attn_scale: float = 1.0

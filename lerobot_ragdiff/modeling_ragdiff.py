@@ -95,6 +95,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         if self.config.env_state_feature:
             self._queues[OBS_ENV_STATE] = deque(maxlen=self.config.n_obs_steps)
         self._stated: dict[int, Preference] = {}
+        self._goals_until_done: list[tuple[int, int]] = []  # (sample, choice_done dim) the chunk guides to
         self._last_chunk: Tensor | None = None
         self.last_retrieval: dict | None = None
 
@@ -149,6 +150,8 @@ class RagDiffPolicy(PreTrainedPolicy):
         if OBS_PREFERENCE in batch and self.config.sampler != "dp":
             if self._observe_stated(batch[OBS_PREFERENCE]):
                 self._queues[ACTION].clear()  # a new statement: replan now, do not finish the old chunk
+        if self._queues[ACTION] and self._guided_goal_reached(batch):
+            self._queues[ACTION].clear()  # e.g. the drink is held: its goal would pull the rest of the chunk back
         if len(self._queues[ACTION]) == 0:
             if self._stated and self.config.sampler != "dp":
                 self.remember_stated()
@@ -386,6 +389,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             if i < batch:
                 preferences[i] = stated if preferences[i] is None else preferences[i].merged_with(stated)
         preferences = self._without_reached_goals(preferences, window)
+        self._goals_until_done = self._goals_with_done_flag(preferences) if terms & {"value", "sr"} else []
         state = self._state_features(window)
         guidance = ChunkGuidance()
         if "attn" in terms:
@@ -442,6 +446,21 @@ class RagDiffPolicy(PreTrainedPolicy):
                 pref = dataclasses.replace(pref, goal=None)
             out.append(pref)
         return out
+
+    def _goals_with_done_flag(self, preferences: list[Preference | None]) -> list[tuple[int, int]]:
+        """(sample, environment-state dim) of each goal that `guidance.choice_done` will end."""
+        done = self.config.guidance.choice_done or {}
+        return [(i, done[str(p.choice)]) for i, p in enumerate(preferences)
+                if p is not None and p.goal is not None and p.choice is not None and str(p.choice) in done]
+
+    def _guided_goal_reached(self, batch: dict[str, Tensor]) -> bool:
+        """Whether a goal the current chunk was guided to is now reached (its choice_done flag is set)."""
+        if not self._goals_until_done or OBS_ENV_STATE not in batch:
+            return False
+        env_state = self.stats.unnormalize(batch[OBS_ENV_STATE], OBS_ENV_STATE)
+        if env_state.ndim == 3:  # (B, T, D) windows: the latest step
+            env_state = env_state[:, -1]
+        return any(float(env_state[i, dim]) >= 0.5 for i, dim in self._goals_until_done if i < env_state.shape[0])
 
     def _current_env_state(self, window: dict[str, Tensor]) -> Tensor:
         """The latest observation.environment_state of the window, in physical units (B, D)."""

@@ -223,6 +223,18 @@ def test_choice_done_drops_the_goal_once_the_chosen_object_is_held():
     assert reaching == fetch
     other = Preference(goal=(0.5, 0.5), choice=1)  # object 1 is not held: its goal stays
     assert policy._without_reached_goals([other, None], window) == [other, None]
+    # The chunk guided to row 1's goal: once row 1 holds its object the rest of the chunk is replanned.
+    assert policy._goals_with_done_flag([held, reaching]) == [(1, 1)]
+    policy.reset()
+    policy._goals_until_done = [(1, 1)]
+    stale = torch.full((2, 4), 9.0)
+    policy._queues["action"].extend([stale, stale])
+    obs = {"observation.state": torch.zeros(2, 3), "observation.environment_state": env_state * 2 - 1}
+    assert not policy._guided_goal_reached(obs)  # row 1 holds nothing yet
+    assert torch.equal(policy.select_action(obs), stale)
+    obs["observation.environment_state"] = torch.tensor([[0.3, 0.0, 0.0], [0.3, 1.0, 0.0]]) * 2 - 1
+    assert policy._guided_goal_reached(obs)
+    assert not torch.equal(policy.select_action(obs), stale)  # replanned: a fresh chunk, not the stale one
     cfg.guidance.choice_done = {"0": 7}
     with pytest.raises(ValueError, match="out of range"):
         policy._without_reached_goals([fetch, None], window)

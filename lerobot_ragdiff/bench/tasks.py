@@ -45,9 +45,9 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     "Serving-v0": {"attn_scale": 0.0, "value_scale": 1.0, "margin": 0.12, "lambda_afford": 30.0},
     # The goal cost is in m^2 (mean over the chunk): at lambda_goal 1 it moved nothing. A constant
     # schedule: which drink to go for is decided in the early denoising steps. I-Atten cost success.
-    # On run I's 8,000-step base, with the goal dropped once the drink is held (choice_done, run J),
-    # value 1.5 gave Q1 0.75 against DP's 0.28 (40 episodes); success peaks sharply there (1: 0.53,
-    # 2: 0.60, 3: 0.25, 0.3: 0.33). Without choice_done value 1 had given 0.00 (lambda_goal 300).
+    # On run I's 8,000-step base, with the goal dropped once the drink is held and the chunk replanned
+    # then (choice_done, run L), value 1.5 gave Q1 0.90 against DP's 0.28 (40 episodes); success peaks
+    # there (0.3: 0.33, 1: 0.78, 2: 0.70, 3: 0.28). Without choice_done value 1 had given 0.00.
     "DrinkFetching-v0": {"attn_scale": 0.0, "value_scale": 1.5, "lambda_goal": 3000.0, "value_schedule": "constant"},
 }
 
