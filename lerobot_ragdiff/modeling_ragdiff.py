@@ -432,13 +432,12 @@ class RagDiffPolicy(PreTrainedPolicy):
     def _without_reached_goals(self, preferences: list[Preference | None], window: dict[str, Tensor]) -> list:
         """Preferences whose choice is done (`guidance.choice_done`, e.g. the drink is held) lose their
         goal: it said where to reach, and pulling back to it would keep the arm from going on (lifting)."""
-        done = self.config.guidance.choice_done
-        if not done or OBS_ENV_STATE not in window:
+        if not self.config.guidance.choice_done or OBS_ENV_STATE not in window:
             return preferences
         env_state = self._current_env_state(window)
         out = []
         for i, pref in enumerate(preferences):
-            dim = done.get(str(pref.choice)) if pref is not None and pref.choice is not None else None
+            dim = self._choice_done_dim(pref)
             if dim is not None and dim >= env_state.shape[-1]:
                 raise ValueError(f"guidance.choice_done[{pref.choice}] = {dim} is out of range for a "
                                  f"{env_state.shape[-1]}-dim observation.environment_state")
@@ -447,24 +446,28 @@ class RagDiffPolicy(PreTrainedPolicy):
             out.append(pref)
         return out
 
+    def _choice_done_dim(self, pref: Preference | None) -> int | None:
+        """The environment-state dim that says `pref`'s choice is achieved (`guidance.choice_done`)."""
+        done = self.config.guidance.choice_done
+        return done.get(str(pref.choice)) if done and pref is not None and pref.choice is not None else None
+
     def _goals_with_done_flag(self, preferences: list[Preference | None]) -> list[tuple[int, int]]:
         """(sample, environment-state dim) of each goal that `guidance.choice_done` will end."""
-        done = self.config.guidance.choice_done or {}
-        return [(i, done[str(p.choice)]) for i, p in enumerate(preferences)
-                if p is not None and p.goal is not None and p.choice is not None and str(p.choice) in done]
+        return [(i, self._choice_done_dim(p)) for i, p in enumerate(preferences)
+                if p is not None and p.goal is not None and self._choice_done_dim(p) is not None]
 
     def _guided_goal_reached(self, batch: dict[str, Tensor]) -> bool:
         """Whether a goal the current chunk was guided to is now reached (its choice_done flag is set)."""
         if not self._goals_until_done or OBS_ENV_STATE not in batch:
             return False
-        env_state = self.stats.unnormalize(batch[OBS_ENV_STATE], OBS_ENV_STATE)
-        if env_state.ndim == 3:  # (B, T, D) windows: the latest step
-            env_state = env_state[:, -1]
+        env_state = self._current_env_state(batch)
         return any(float(env_state[i, dim]) >= 0.5 for i, dim in self._goals_until_done if i < env_state.shape[0])
 
-    def _current_env_state(self, window: dict[str, Tensor]) -> Tensor:
-        """The latest observation.environment_state of the window, in physical units (B, D)."""
-        return self.stats.unnormalize(window[OBS_ENV_STATE][:, -1], OBS_ENV_STATE)
+    def _current_env_state(self, obs: dict[str, Tensor]) -> Tensor:
+        """The latest observation.environment_state of a window (B, T, D) or a step (B, D), in physical
+        units (B, D)."""
+        env_state = obs[OBS_ENV_STATE]
+        return self.stats.unnormalize(env_state[:, -1] if env_state.ndim == 3 else env_state, OBS_ENV_STATE)
 
     # --- run-time preferences ------------------------------------------------------------------------------
     def _observe_stated(self, vectors: Tensor) -> bool:

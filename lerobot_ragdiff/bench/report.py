@@ -112,15 +112,15 @@ def paper_side_by_side(cells: list[dict]) -> str:
             continue
         cols = METRICS[: len(next(iter(paper.values())))]
         header = ["Method"] + [f"{m.split('_')[0]} {who}" for m in cols for who in ("paper", "ours")]
-        lines += [f"**{task_slug(task)}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        rows = []
         for mode, figures in paper.items():
             cell = idx.get((task, "q1", mode))
             s = summarise(cell) if cell else {}
             row = [LABELS[mode]]
             for metric, value in zip(cols, figures, strict=True):
                 row += [f"{value:.2f}", _fmt(s.get(metric, {}), False)]
-            lines.append("| " + " | ".join(row) + " |")
-        lines.append("")
+            rows.append(row)
+        lines += [f"**{task_slug(task)}**", "", *_md_table(header, rows), ""]
     return "\n".join(lines)
 
 
@@ -134,6 +134,22 @@ def _index(cells: list[dict]) -> dict:
     return {(c["task"], c["protocol"], c["mode"]): c for c in cells}
 
 
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def _mode_rows(idx: dict, modes: list[str], tasks: list[str], protocol: str, figures) -> list[list[str]]:
+    """One row per mode: its label, then `figures(summary)` of its `protocol` cell on each task."""
+    rows = []
+    for mode in modes:
+        row = [LABELS[mode]]
+        for t in tasks:
+            cell = idx.get((t, protocol, mode))
+            row += figures(summarise(cell) if cell else {})
+        rows.append(row)
+    return rows
+
+
 def markdown_tables(cells: list[dict], budget: Budget) -> str:
     idx = _index(cells)
     tasks = [t for t in TASKS if any(k[0] == t for k in idx)]
@@ -145,49 +161,35 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
                   "Success ↑ (PushT: max goal coverage, Diffusion Policy's score), force- and afford-violation "
                   "rates ↓; mean ± std over episodes.", ""]
         header = ["Method"] + [f"{task_slug(t)} {m}" for t in q1_tasks for m in ("Succ", "Force", "Afford")]
-        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for mode in modes:
-            row = [LABELS[mode]]
-            for t in q1_tasks:
-                cell = idx.get((t, "q1", mode))
-                s = summarise(cell) if cell else {}
-                row += [_fmt(s.get(m, {})) for m in METRICS]
-            lines.append("| " + " | ".join(row) + " |")
+        lines += _md_table(header, _mode_rows(idx, modes, q1_tasks, "q1",
+                                              lambda s: [_fmt(s.get(m, {})) for m in METRICS]))
     q2_tasks = [t for t in tasks if any(k[:2] == (t, "q2") for k in idx)]
     if q2_tasks:
         lines += ["", "## Q2: changing preferences", "",
                   "Force-violation rate ↓ after the user halves their limit (trial 1: said; trials 2-3: the "
                   "same change, unsaid; PrefMem kept across trials). Mean ± std over users.", ""]
         header = ["Method"] + [f"{task_slug(t)} T{k}" for t in q2_tasks for k in range(1, TRIALS + 1)]
-        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for mode in modes:
-            row = [LABELS[mode]]
-            for t in q2_tasks:
-                cell = idx.get((t, "q2", mode))
-                s = summarise(cell) if cell else {}
-                row += [_fmt(s.get(f"trial{k}", {}).get("violation_after_change", {})) for k in range(1, TRIALS + 1)]
-            lines.append("| " + " | ".join(row) + " |")
+        lines += _md_table(header, _mode_rows(
+            idx, modes, q2_tasks, "q2",
+            lambda s: [_fmt(s.get(f"trial{k}", {}).get("violation_after_change", {})) for k in range(1, TRIALS + 1)]))
     lang = [c for c in cells if c["protocol"] == "language"]
     if lang:
         drinks = sorted({e["drink"] for c in lang for e in c["episodes"]})
         lines += ["", "## Guidance by language (DrinkFetching)", "",
                   "Success ↑ by the drink the instruction names; nothing stated on the preference channel.", ""]
-        header = ["Method", "all"] + drinks
-        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        rows = []
         for mode in modes:
             cell = idx.get((lang[0]["task"], "language", mode))
             if cell is None:
                 continue
             s = summarise(cell)
-            lines.append("| " + " | ".join([LABELS[mode], _fmt(s["success"], False)]
-                                            + [_fmt(s.get(f"success_{d}", {}), False) for d in drinks]) + " |")
+            rows.append([LABELS[mode], _fmt(s["success"], False)] + [_fmt(s.get(f"success_{d}", {}), False) for d in drinks])
+        lines += _md_table(["Method", "all"] + drinks, rows)
     sens = sorted((c for c in cells if c["protocol"] == "sensitivity"), key=lambda c: (c["scale"], c["value"]))
     if sens:
+        rows = [[c["scale"], f"{c['value']:g}", *(_fmt(summarise(c)[m]) for m in METRICS)] for c in sens]
         lines += ["", f"## Sensitivity of RAG-Diff ({task_slug(sens[0]['task'])}, Q1)", "",
-                  "| scale | value | success | force | afford |", "|---|---|---|---|---|"]
-        for c in sens:
-            s = summarise(c)
-            lines.append(f"| {c['scale']} | {c['value']:g} | " + " | ".join(_fmt(s[m]) for m in METRICS) + " |")
+                  *_md_table(["scale", "value", "success", "force", "afford"], rows)]
     side = paper_side_by_side(cells)
     if side:
         lines += ["", "## Beside the paper's Table II (simulation)", "", side]
