@@ -38,6 +38,8 @@ class GuidanceConfig:
         position_dims: indices of the action dimensions that are positions (the coordinates regions and
             goals live in). None: the first `dim` action dimensions, `dim` from the region or goal.
         guard_iters: projection iterations of the hard guardrail.
+        guard_max_step: the most one iteration of the guardrail's force projection moves an action, in
+            normalised action units (0.01 is about 3 mm of a caregiving TCP target, 2.6 px in PushT).
         preference: a `Preference` (a mapping; JSON on the CLI) stated from the start of every episode (a CLI shortcut for
             `policy.update_preference`); it takes priority over retrieved preferences.
         preference_codec: decoder of `observation.preference` ("auto" picks by vector size; see
@@ -72,6 +74,7 @@ class GuidanceConfig:
     sr_samples: int = 8
     position_dims: tuple[int, ...] | None = None
     guard_iters: int = 5
+    guard_max_step: float = 0.01
     train_constraint: dict | None = None
     preference_codec: str = "auto"
     preference: dict | None = None
@@ -93,6 +96,8 @@ class GuidanceConfig:
             raise ValueError(f"`guidance.grad_clip` must be > 0. Got {self.grad_clip}.")
         if self.sr_samples < 1:
             raise ValueError(f"`guidance.sr_samples` must be >= 1. Got {self.sr_samples}.")
+        if not (isinstance(self.guard_max_step, (int, float)) and 0 < self.guard_max_step < float("inf")):
+            raise ValueError(f"`guidance.guard_max_step` must be a positive, finite number. Got {self.guard_max_step!r}.")
         if self.guard_iters < 1:
             raise ValueError(f"`guidance.guard_iters` must be >= 1. Got {self.guard_iters}.")
         for name in ("attn_window", "value_window"):

@@ -306,7 +306,9 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _guard_fn(self, preferences: list[Preference | None], state: Tensor):
         """Hard guardrail: project each action out of avoid regions (Newton steps on the SDF) and back
-        under the force limit where g_phi predicts a violation (Newton steps on g_phi)."""
+        under the force limit where g_phi predicts a violation (Newton steps on g_phi, each at most
+        `guard_max_step` long: g_phi is a learned model, and where it is flat a full Newton step leaves
+        the data by metres)."""
         g, n_past = self.config.guidance, self.config.n_obs_steps - 1
 
         def guard(chunk: Tensor) -> Tensor:
@@ -322,7 +324,9 @@ class RagDiffPolicy(PreTrainedPolicy):
                         if not (excess > 0).any():
                             break
                         grad = input_gradient(force, a_norm)
-                        a_norm = a_norm - excess[..., None] * grad / grad.pow(2).sum(-1, keepdim=True).clamp_min(1e-12)
+                        step = excess[..., None] * grad / grad.pow(2).sum(-1, keepdim=True).clamp_min(1e-12)
+                        length = step.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                        a_norm = a_norm - step * (g.guard_max_step / length).clamp(max=1.0)
                 actions = self.stats.unnormalize(a_norm, ACTION)
                 if pref is not None and pref.regions:
                     dims = self._position_dims(pref.regions[0].dim)

@@ -81,14 +81,31 @@ class PolicyStatistics(nn.Module):
             # differentiate through the map later.
             with torch.inference_mode(False), torch.no_grad():
                 step = self._normalizer(x.device)
-                shape = getattr(self, _buffer_name(key, "min")).shape
-                zero = torch.zeros(shape, device=x.device, dtype=x.dtype)
                 ftype = self.features[key].type
+                ref = self._reference(key)
+                # float64: on a dimension that is constant in the data LeRobot divides by its eps (1e-8),
+                # and x * 2e8 + offset cancels to garbage in float32 (0 where LeRobot gives -1).
+                zero = torch.zeros(ref.shape, device=x.device, dtype=torch.float64)
                 offset = step._apply_transform(zero, key, ftype, inverse=inverse)
                 scale = step._apply_transform(zero + 1, key, ftype, inverse=inverse) - offset
+                if not inverse:
+                    # Such a dimension maps to LeRobot's value at the constant, whatever x is: the
+                    # data never varied there, and LeRobot's own slope (1/eps) is no usable map.
+                    constant = scale.abs() > 1e6
+                    at_ref = step._apply_transform(ref.to(device=x.device, dtype=torch.float64), key, ftype,
+                                                   inverse=False)
+                    offset = torch.where(constant, at_ref, offset)
+                    scale = torch.where(constant, torch.zeros_like(scale), scale)
+                scale, offset = scale.to(x.dtype), offset.to(x.dtype)
             affine = self._affine[cache_key] = (scale, offset)
         scale, offset = affine
         return x * scale + offset
+
+    def _reference(self, key: str) -> Tensor:
+        """The value a constant dimension of `key` holds in the data: its mean (MEAN_STD) or min."""
+        mode = self.norm_map.get(self.features[key].type)
+        stat = "mean" if mode is not None and mode.value == "MEAN_STD" else "min"
+        return getattr(self, _buffer_name(key, stat))
 
     def normalize(self, x: Tensor, key: str) -> Tensor:
         return self._transform(x, key, inverse=False)

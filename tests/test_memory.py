@@ -224,6 +224,45 @@ def test_guardrail_keeps_every_action_out_of_the_region(policy_and_memory):
         assert (dist >= 60).all(), dist.min()
 
 
+class _FlatForce(torch.nn.Module):
+    """A force model far above any limit and nearly flat in the action: where g_phi looks like this,
+    a full Newton step to the limit is metres long."""
+
+    def forward(self, state, action):
+        return 50.0 + 1e-4 * action.sum(-1)
+
+
+def test_guardrail_force_projection_is_bounded_per_step():
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
+    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+    from lerobot_ragdiff.preferences import Preference
+
+    config = RagDiffConfig(
+        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
+        pretrained_backbone_weights=None,
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
+                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (2,)),
+                        "observation.force": PolicyFeature(FeatureType.STATE, (1,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))})
+    stats = {"observation.state": {"min": torch.zeros(3), "max": torch.ones(3)},
+             "observation.environment_state": {"min": torch.zeros(2), "max": torch.ones(2)},
+             "observation.force": {"min": torch.zeros(1), "max": torch.full((1,), 50.0)},
+             "action": {"min": torch.zeros(2), "max": torch.ones(2)}}
+    policy = RagDiffPolicy(config, dataset_stats=stats).eval()
+    assert policy.force_head is not None
+    policy.force_head = _FlatForce()
+    chunk, n_past = torch.zeros(1, config.horizon, 2), config.n_obs_steps - 1
+    moved = {}
+    for bound in (0.01, 1e9):
+        with configured(policy, **{"guidance.guard_max_step": bound, "guidance.guard_iters": 5}):
+            out = policy._guard_fn([Preference(force_threshold=5.0)], torch.zeros(1, 5))(chunk)
+        moved[bound] = (out - chunk)[:, n_past:].norm(dim=-1)
+    assert (moved[0.01] <= 5 * 0.01 + 1e-5).all() and (moved[0.01] > 0.04).all()
+    assert (moved[1e9] > 1.0).all()  # unbounded, the same projection leaves the data entirely
+
+
 def test_stated_preference_goes_through_the_delta_rule_and_is_recalled(policy_and_memory):
     policy, memory, ds = policy_and_memory
     policy.attach_memory(memory)

@@ -39,6 +39,10 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
     # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
+    # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
+    # LeRobot does): RAG-Diff 0.79 / 0.81 / 0.79 / 0.68 / 0.51 at attn_scale 0.3 / 0.5 / 0.75 / 1 / 1.5,
+    # DP 0.71. Value guidance keeps the default 0.3.
+    "MedicineHandover-v0": {"attn_scale": 0.5},
     # I-Atten raised the afford rate at the scales tried (a careful snippet puts the dish clear of
     # another episode's line of sight). Margin: the dish hangs up to about 12 cm from the tool. At
     # lambda_afford 1 the afford rate barely moved (0.09 against DP's 0.11); from 30 up it was 0.00.
