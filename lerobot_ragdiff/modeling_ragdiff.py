@@ -445,7 +445,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             if dim is not None and dim >= env_state.shape[-1]:
                 raise ValueError(f"guidance.choice_done[{pref.choice}] = {dim} is out of range for a "
                                  f"{env_state.shape[-1]}-dim observation.environment_state")
-            if dim is not None and pref.goal is not None and float(env_state[i, dim]) >= 0.5:
+            if dim is not None and pref.goal is not None and self._flag_set(env_state, i, dim):
                 pref = dataclasses.replace(pref, goal=None)
             out.append(pref)
         return out
@@ -457,15 +457,20 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _goals_with_done_flag(self, preferences: list[Preference | None]) -> list[tuple[int, int]]:
         """(sample, environment-state dim) of each goal that `guidance.choice_done` will end."""
-        return [(i, self._choice_done_dim(p)) for i, p in enumerate(preferences)
-                if p is not None and p.goal is not None and self._choice_done_dim(p) is not None]
+        return [(i, dim) for i, p in enumerate(preferences)
+                if p is not None and p.goal is not None and (dim := self._choice_done_dim(p)) is not None]
 
     def _guided_goal_reached(self, batch: dict[str, Tensor]) -> bool:
         """Whether a goal the current chunk was guided to is now reached (its choice_done flag is set)."""
         if not self._goals_until_done or OBS_ENV_STATE not in batch:
             return False
         env_state = self._current_env_state(batch)
-        return any(float(env_state[i, dim]) >= 0.5 for i, dim in self._goals_until_done if i < env_state.shape[0])
+        return any(self._flag_set(env_state, i, dim) for i, dim in self._goals_until_done if i < env_state.shape[0])
+
+    @staticmethod
+    def _flag_set(env_state: Tensor, sample: int, dim: int) -> bool:
+        """A `choice_done` flag of the physical environment state counts as set from 0.5 up."""
+        return float(env_state[sample, dim]) >= 0.5
 
     def _current_env_state(self, obs: dict[str, Tensor]) -> Tensor:
         """The latest observation.environment_state of a window (B, T, D) or a step (B, D), in physical

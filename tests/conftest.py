@@ -70,6 +70,34 @@ def run_lerobot_eval_many(runs: list[list[str]], cwd: Path) -> subprocess.Comple
     return run_cli([sys.executable, "-c", _EVAL_MANY, json.dumps(runs)], cwd=cwd)
 
 
+def tiny_env_state_policy(env_dim: int, env_max: float, force_max: float | None = None, **guidance):
+    """A 1-layer RagDiff policy over state (3) and environment state (env_dim, MIN_MAX in [0, env_max]),
+    with a force head on `observation.force` (MIN_MAX in [0, force_max]) when force_max is given, and
+    `guidance` set on its config (validated); returns (config, policy)."""
+    import torch
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
+    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+
+    inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
+              "observation.environment_state": PolicyFeature(FeatureType.ENV, (env_dim,))}
+    stats = {"observation.environment_state": {"min": torch.zeros(env_dim), "max": torch.ones(env_dim) * env_max},
+             "observation.state": {"min": torch.zeros(3), "max": torch.ones(3)},
+             "action": {"min": torch.zeros(4), "max": torch.ones(4)}}
+    if force_max is not None:
+        inputs["observation.force"] = PolicyFeature(FeatureType.STATE, (1,))
+        stats["observation.force"] = {"min": torch.zeros(1), "max": torch.full((1,), force_max)}
+    cfg = RagDiffConfig(
+        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
+        pretrained_backbone_weights=None, crop_shape=None, input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    for name, value in guidance.items():
+        setattr(cfg.guidance, name, value)
+    cfg.guidance.validate()
+    return cfg, RagDiffPolicy(cfg, dataset_stats=stats)
+
+
 @pytest.fixture(scope="session")
 def pusht_dataset(tmp_path_factory) -> tuple[str, Path]:
     root = tmp_path_factory.mktemp("datasets") / "pusht_tiny"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import VENV_BIN, run_cli
+from conftest import VENV_BIN, run_cli, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise, write_report
@@ -155,34 +155,11 @@ def test_caregiving_codec_decodes_the_choice():
     assert Preference.from_dict({"choice": 1}).merged_with(Preference(force_threshold=3)).choice == 1
 
 
-def _tiny_env_state_policy(env_dim: int, env_max: float, **guidance):
-    """A 1-layer RagDiff policy over state (3) and environment state (env_dim, MIN_MAX in [0, env_max]),
-    with `guidance` set on its config (validated); returns (config, policy)."""
-    from lerobot.configs import FeatureType, PolicyFeature
-
-    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
-    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
-
-    cfg = RagDiffConfig(
-        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
-        pretrained_backbone_weights=None, crop_shape=None,
-        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
-                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (env_dim,))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
-    for name, value in guidance.items():
-        setattr(cfg.guidance, name, value)
-    cfg.guidance.validate()
-    stats = {"observation.environment_state": {"min": torch.zeros(env_dim), "max": torch.ones(env_dim) * env_max},
-             "observation.state": {"min": torch.zeros(3), "max": torch.ones(3)},
-             "action": {"min": torch.zeros(4), "max": torch.ones(4)}}
-    return cfg, RagDiffPolicy(cfg, dataset_stats=stats)
-
-
 def test_choice_targets_put_the_goal_where_the_chosen_object_is_now():
     from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
 
     # Python keys; the CLI's JSON gives strings
-    cfg, policy = _tiny_env_state_policy(6, 2.0, choice_targets={0: [0, 1, 2], 1: (3, 4, 5)})
+    cfg, policy = tiny_env_state_policy(6, 2.0, choice_targets={0: [0, 1, 2], 1: (3, 4, 5)})
     assert cfg.guidance.choice_targets == {"0": [0, 1, 2], "1": [3, 4, 5]}
     bad = RagDiffConfig().guidance
     bad.choice_targets = {"x": [0]}
@@ -204,7 +181,7 @@ def test_choice_targets_put_the_goal_where_the_chosen_object_is_now():
 def test_choice_done_drops_the_goal_once_the_chosen_object_is_held():
     from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
 
-    cfg, policy = _tiny_env_state_policy(3, 1.0, choice_done={0: 1, 1: 2})
+    cfg, policy = tiny_env_state_policy(3, 1.0, choice_done={0: 1, 1: 2})
     assert cfg.guidance.choice_done == {"0": 1, "1": 2}
     for bad in ({"x": 1}, {"0": -1}, {"0": [1]}, {"0": True}):
         wrong = RagDiffConfig().guidance

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import tiny_env_state_policy
+
 from lerobot_ragdiff.memory.index import ExactIndex, FaissIndex
 from lerobot_ragdiff.memory.store import PrefMemError, PrefMem
 from lerobot_ragdiff.preferences import Preference, Region
@@ -233,27 +235,11 @@ class _FlatForce(torch.nn.Module):
 
 
 def test_guardrail_force_projection_is_bounded_per_step():
-    from lerobot.configs import FeatureType, PolicyFeature
-
-    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
-    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
-    from lerobot_ragdiff.preferences import Preference
-
-    config = RagDiffConfig(
-        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
-        pretrained_backbone_weights=None,
-        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
-                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (2,)),
-                        "observation.force": PolicyFeature(FeatureType.STATE, (1,))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))})
-    stats = {"observation.state": {"min": torch.zeros(3), "max": torch.ones(3)},
-             "observation.environment_state": {"min": torch.zeros(2), "max": torch.ones(2)},
-             "observation.force": {"min": torch.zeros(1), "max": torch.full((1,), 50.0)},
-             "action": {"min": torch.zeros(2), "max": torch.ones(2)}}
-    policy = RagDiffPolicy(config, dataset_stats=stats).eval()
+    config, policy = tiny_env_state_policy(2, 1.0, force_max=50.0)
+    policy.eval()
     assert policy.force_head is not None
     policy.force_head = _FlatForce()
-    chunk, n_past = torch.zeros(1, config.horizon, 2), config.n_obs_steps - 1
+    chunk, n_past = torch.zeros(1, config.horizon, 4), config.n_obs_steps - 1
     moved = {}
     for bound in (0.01, 1e9):
         with configured(policy, **{"guidance.guard_max_step": bound, "guidance.guard_iters": 5}):
