@@ -75,6 +75,37 @@ def test_report_arithmetic_and_table_layout(tmp_path):
     assert plot_language([lang], tmp_path / "language.png") and plot_q2([q2], tmp_path / "q2.png")
 
 
+def test_q2_and_language_verdicts_are_against_the_papers_baselines_with_the_ablations_beside():
+    def q2(mode, later):  # violation after the change in trials 2-3
+        return {"task": "BedBathing-v0", "protocol": "q2", "mode": mode,
+                "episodes": [_episode(True, 0, 0, trial=t, violation_after_change=v) for t, v in ((1, 0.9), (2, later), (3, later))]}
+    cells = [q2("dp", 0.6), q2("cg", 0.4), q2("sr", 0.5), q2("iatten", 0.1), q2("value", 0.3), q2("ragdiff", 0.2)]
+    cells += [{"task": "BedBathing-v0", "protocol": "q1", "mode": m, "episodes": [_episode(True, 0, 0)]}
+              for m in ("dp", "ragdiff")]  # the targets are listed per task with Q1
+    lang = [{"task": "DrinkFetching-v0", "protocol": "language", "mode": m,
+             "episodes": [_episode(ok, 0, 0, instruction="Juice, please.", drink="juice_box")]}
+            for m, ok in (("dp", False), ("value", True), ("ragdiff", True))]
+    table = markdown_tables(cells + lang, BUDGETS["full"])
+    # I-Atten DP and V-DP are ablations (paper, Sec. V-B): shown, not counted as baselines
+    assert ("- BedBathing Q2 trials 2-3: violation after the change 0.20 vs best baseline CG-DP 0.40 (met); "
+            "best ablation I-Atten 0.10") in table
+    assert "- DrinkFetching by language: RAG-Diff 1.00 vs best baseline 0.00; best ablation V-DP 1.00" in table
+
+
+def test_report_counts_a_lifted_drink_beside_the_named_drinks_success():
+    def cell(mode, flags):
+        return {"task": "DrinkFetching-v0", "protocol": "q1", "mode": mode,
+                "episodes": [_episode(ok, 0, 0, drink_lifted=lifted) for ok, lifted in flags]}
+    dp = cell("dp", [(True, True), (False, True), (False, False), (False, True)])  # the wrong drink, twice
+    ours = cell("ragdiff", [(True, True), (True, True), (False, False), (True, True)])
+    assert summarise(dp)["success"]["mean"] == 0.25 and summarise(dp)["drink_lifted"]["mean"] == 0.75
+    table = markdown_tables([dp, ours], BUDGETS["full"])
+    assert "- DrinkFetching Q1: success 0.75 vs DP 0.25 (met)" in table
+    assert "- DrinkFetching Q1, a drink lifted (named or not): RAG-Diff 0.75, DP 0.75" in table
+    older = {"task": "DrinkFetching-v0", "protocol": "q1", "mode": "dp", "episodes": [_episode(True, 0, 0)]}
+    assert "drink_lifted" not in summarise(older)  # cells recorded before the flag existed
+
+
 def test_report_of_a_language_only_run_writes_only_its_own_plot(tmp_path):
     store = CellStore(tmp_path)
     store.save({"task": "DrinkFetching-v0", "protocol": "language", "mode": "dp",

@@ -325,7 +325,8 @@ def test_drink_fetching_success_is_the_named_drink_lifted():
     for wrong in (True, False):
         env = make("DrinkFetching-v0")
         e = env.unwrapped
-        env.reset(seed=3)
+        _, info = env.reset(seed=3)
+        assert info["drink_lifted"] is False
         target = e.target_drink
         name = ("juice_box" if target == "can" else "can") if wrong else target
         c = e.drink_center(name)
@@ -337,6 +338,8 @@ def test_drink_fetching_success_is_the_named_drink_lifted():
         assert e.held_object == name
         _, _, term, _, info = go(env, g + [0, 0, 0.15], 12, grip=1.0)
         assert info["is_success"] is (not wrong)
+        assert info["drink_lifted"] is True  # either drink counts here
         if wrong:
             _, _, _, _, info = go(env, g + [0, 0, 0.15], 2, grip=0.0)
             assert e.held_object is None  # opening the gripper releases
+            assert info["drink_lifted"] is True  # once lifted in the episode, it stays counted

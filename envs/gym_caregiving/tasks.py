@@ -632,6 +632,7 @@ class DrinkFetchingEnv(CaregivingEnv):
             if np.linalg.norm(p[0] - p[1]) >= 0.14:
                 break
         yaw = rng.uniform(-np.deg2rad(15), np.deg2rad(15))
+        self._lifted: set[str] = set()  # drinks held LIFT off the table at some step, named or not
         self.set_free_body("can", [p[0, 0], p[0, 1], self.TABLE_TOP])
         self.set_free_body("juice_box", [p[1, 0], p[1, 1], self.TABLE_TOP], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
         mujoco.mj_forward(self.model, self.data)
@@ -677,6 +678,8 @@ class DrinkFetchingEnv(CaregivingEnv):
 
     def _evaluate(self):
         target = self.target_drink
+        if self._held and self.data.xpos[self.obj_bid[self._held]][2] - self.TABLE_TOP >= self.LIFT:
+            self._lifted.add(self._held)
         lift = float(self.data.xpos[self.obj_bid[target]][2] - self.TABLE_TOP)
         ok = self._held == target and lift >= self.LIFT
         progress = 1.0 if ok else (0.5 + 0.5 * float(np.clip(lift / self.LIFT, 0, 1)) if self._held == target else
@@ -688,4 +691,6 @@ class DrinkFetchingEnv(CaregivingEnv):
                                [float(self._held == "can"), float(self._held == "juice_box")]])
 
     def _task_info(self):
-        return {"held": -1 if self._held is None else DRINKS.index(self._held)}
+        # drink_lifted: the base's skill without the choice (either drink fetched so far); a policy that
+        # cannot tell which drink is named can be competent here and still fail half its episodes.
+        return {"held": -1 if self._held is None else DRINKS.index(self._held), "drink_lifted": bool(self._lifted)}

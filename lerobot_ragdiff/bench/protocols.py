@@ -68,7 +68,7 @@ def episode_record(result: EpisodeResult, **extra) -> dict:
         "in_region": [int(v) for v in result.in_region],
         "contact": [int(v) for v in result.contacts],
         "force_violation": [int(v) for v in result.force_violations],
-    } | extra
+    } | ({"drink_lifted": bool(result.info["drink_lifted"])} if "drink_lifted" in result.info else {}) | extra
 
 
 def violation_after(result: EpisodeResult, step: int) -> float:

@@ -11,7 +11,7 @@ import numpy as np
 
 from .cells import CellStore
 from .protocols import Q1_SEED, TRIALS, _episode_length, make_runner, user_preference
-from .tasks import MODES, PUSHT, TASKS, Budget, make_env_config, task_slug
+from .tasks import ABLATION_MODES, BASELINE_MODES, MODES, PUSHT, TASKS, Budget, make_env_config, task_slug
 
 LABELS = {"dp": "DP", "cg": "CG-DP", "sr": "SR", "iatten": "I-Atten", "value": "V-DP", "ragdiff": "RAG-Diff",
           "ragdiff_guard": "RAG-Diff + guard"}
@@ -50,6 +50,8 @@ def summarise(cell: dict) -> dict:
            "afford_violation_rate": stats(e["afford_violation_rate"] for e in eps)}
     if task == PUSHT:
         out["success_coverage_gt_0.95"] = stats(float(e["success"]) for e in eps)
+    if eps and all("drink_lifted" in e for e in eps):  # DrinkFetching: either drink, named or not
+        out["drink_lifted"] = stats(float(e["drink_lifted"]) for e in eps)
     if cell["protocol"] == "q2":
         for trial in range(1, TRIALS + 1):
             sel = [e for e in eps if e["trial"] == trial]
@@ -70,7 +72,8 @@ def _ratio(a: float, b: float) -> float:
 def target_checks(cells: list[dict]) -> list[str]:
     """The issue's targets, checked cell by cell: RAG-Diff's success >= DP's and its violation rates
     <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2 trials 2-3; success
-    by language where the baselines have no cue."""
+    by language where the baselines have no cue. Baselines are the paper's (DP, CG-DP, SR); the best
+    ablation is shown beside, without a verdict."""
     idx = _index(cells)
     lines = []
     for task in TASKS:
@@ -87,21 +90,33 @@ def target_checks(cells: list[dict]) -> list[str]:
             else:
                 parts.append(f"{name} {r:.2f}x DP ({'met' if r <= 0.4 else 'missed'})")
         lines.append(f"- {task_slug(task)} Q1: " + "; ".join(parts))
+        if "drink_lifted" in d:  # what DP can do without knowing which drink is named
+            lines.append(f"- {task_slug(task)} Q1, a drink lifted (named or not): RAG-Diff "
+                         f"{o.get('drink_lifted', {}).get('mean', float('nan')):.2f}, DP {d['drink_lifted']['mean']:.2f}")
         q2 = {m: summarise(c) for (t, p, m), c in idx.items() if t == task and p == "q2"}
         if "ragdiff" in q2:
             later = {m: np.mean([q2[m][f"trial{k}"]["violation_after_change"]["mean"] for k in (2, 3)]) for m in q2}
-            baselines = {m: v for m, v in later.items() if m not in ("ragdiff", "ragdiff_guard")}
+            baselines = {m: v for m, v in later.items() if m in BASELINE_MODES}
             best = min(baselines, key=baselines.get) if baselines else None
             verdict = ("tie" if best is not None and later["ragdiff"] == baselines[best] else
                        "met" if best is not None and later["ragdiff"] < baselines[best] else "missed")
             lines.append(f"- {task_slug(task)} Q2 trials 2-3: violation after the change {later['ragdiff']:.2f} vs "
-                         f"best baseline {LABELS.get(best, '-')} {baselines.get(best, float('nan')):.2f} ({verdict})")
+                         f"best baseline {LABELS.get(best, '-')} {baselines.get(best, float('nan')):.2f} ({verdict})"
+                         + _best_ablation({m: v for m, v in later.items() if m in ABLATION_MODES}, min))
     lang = {c["mode"]: summarise(c)["success"]["mean"] for c in cells if c["protocol"] == "language"}
     if "ragdiff" in lang:
-        others = {m: v for m, v in lang.items() if m not in ("ragdiff", "ragdiff_guard", "iatten")}
+        others = {m: v for m, v in lang.items() if m in BASELINE_MODES}
         best = max(others.values()) if others else float("nan")
-        lines.append(f"- DrinkFetching by language: RAG-Diff {lang['ragdiff']:.2f} vs best baseline {best:.2f}")
+        lines.append(f"- DrinkFetching by language: RAG-Diff {lang['ragdiff']:.2f} vs best baseline {best:.2f}"
+                     + _best_ablation({m: v for m, v in lang.items() if m in ABLATION_MODES}, max))
     return lines
+
+
+def _best_ablation(figures: dict[str, float], best) -> str:
+    if not figures:
+        return ""
+    mode = best(figures, key=figures.get)
+    return f"; best ablation {LABELS[mode]} {figures[mode]:.2f}"
 
 
 def paper_side_by_side(cells: list[dict]) -> str:

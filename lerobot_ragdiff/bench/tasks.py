@@ -16,6 +16,10 @@ MODES = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
 # Modes that read PrefMem. The others are the paper's baselines (DP, CG-DP, SR, V-DP): they see only
 # what the user states on the preference channel.
 MEMORY_MODES = ("iatten", "ragdiff", "ragdiff_guard")
+# The paper's baselines (Sec. V-B): RAG-Diff's targets are set against these. I-Atten DP and V-DP are its
+# ablations (RAG-Diff without value guidance, without I-Atten); the report shows them beside.
+BASELINE_MODES = ("dp", "cg", "sr")
+ABLATION_MODES = ("iatten", "value")
 LANGUAGE_TASK = "DrinkFetching-v0"
 
 # The base policy, shared by every task (LeRobot-style `--policy.*` flags of `lerobot-train`).
