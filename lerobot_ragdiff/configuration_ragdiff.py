@@ -196,6 +196,11 @@ class RagDiffConfig(DiffusionConfig):
             observation step and modality (state, environment state, each camera), so T_c = n_obs_steps x
             n_modalities; "per_step": the modalities of one step are concatenated into one token, T_c =
             n_obs_steps.
+        obs_encoder_layers: Transformer encoder layers (self-attention over the context tokens, then an
+            MLP; the width, heads and dropout above) between the token embeddings and the denoiser's
+            cross-attention, like Chi et al.'s `n_cond_layers`. 0 (default): the context tokens are the
+            linear embeddings themselves, and the denoiser's cross-attention and MLPs are the only
+            place where state and environment state meet.
         prompt_training: Fraction of training samples whose cross-attention memory also holds prompt
             tokens P, built exactly as I-Atten builds them from a retrieved snippet, from the batch's
             most similar sample of another episode (cosine of the mean context tokens). 0 (default): the
@@ -229,6 +234,7 @@ class RagDiffConfig(DiffusionConfig):
     dropout: float = 0.1
     causal_attn: bool = True
     obs_token_layout: str = "per_modality"
+    obs_encoder_layers: int = 0
     prompt_training: float = 0.0
 
     # Inference-time steering (the frozen base is unchanged by these).
@@ -255,6 +261,9 @@ class RagDiffConfig(DiffusionConfig):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"`{name}` must be a positive integer. Got {value!r}.")
+        if (not isinstance(self.obs_encoder_layers, int) or isinstance(self.obs_encoder_layers, bool)
+                or self.obs_encoder_layers < 0):
+            raise ValueError(f"`obs_encoder_layers` must be a non-negative integer. Got {self.obs_encoder_layers!r}.")
         if self.d_model % self.n_heads != 0:
             raise ValueError(
                 f"`d_model` ({self.d_model}) must be divisible by `n_heads` ({self.n_heads})."

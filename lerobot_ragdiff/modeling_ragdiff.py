@@ -543,7 +543,8 @@ class ObservationTokenizer(nn.Module):
     """Observation window -> context tokens C (B, T_c, d), using LeRobot's own encoders.
 
     Low-dimensional inputs are linear embeddings; each camera goes through LeRobot's
-    `DiffusionRgbEncoder` (ResNet + spatial softmax) and a linear projection to d.
+    `DiffusionRgbEncoder` (ResNet + spatial softmax) and a linear projection to d. With
+    `obs_encoder_layers` a transformer encoder then lets the tokens attend to each other.
     """
 
     def __init__(self, config: RagDiffConfig):
@@ -572,6 +573,11 @@ class ObservationTokenizer(nn.Module):
         self.num_tokens = config.n_obs_steps * tokens_per_step
         self.pos_emb = nn.Parameter(torch.zeros(1, self.num_tokens, d))
         nn.init.normal_(self.pos_emb, std=0.02)
+        self.encoder = None
+        if config.obs_encoder_layers:
+            layer = nn.TransformerEncoderLayer(d, config.n_heads, config.dim_feedforward, config.dropout,
+                                               activation="gelu", batch_first=True, norm_first=True)
+            self.encoder = nn.TransformerEncoder(layer, config.obs_encoder_layers, enable_nested_tensor=False)
 
     def _image_features(self, images: Tensor) -> list[Tensor]:
         """(B, S, N, C, H, W) -> N tensors (B, S, F)."""
@@ -596,7 +602,8 @@ class ObservationTokenizer(nn.Module):
             tokens = tokens.flatten(1, 2)
         else:
             tokens = self.embeds[0](torch.cat(feats, dim=-1))
-        return tokens + self.pos_emb
+        tokens = tokens + self.pos_emb
+        return tokens if self.encoder is None else self.encoder(tokens)
 
 
 class CrossAttention(nn.Module):

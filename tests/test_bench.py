@@ -11,8 +11,9 @@ from conftest import VENV_BIN, run_cli, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise, write_report
-from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, TASK_GUIDANCE, TASKS,
-                                         eval_overrides, parse_modes, parse_tasks)
+from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, TASK_GUIDANCE,
+                                         TASK_POLICY_FLAGS, TASKS, eval_overrides, parse_modes, parse_tasks,
+                                         policy_flags)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
 from lerobot_ragdiff.evaluation import EpisodeResult
 from lerobot_ragdiff.preference_codecs import decode_caregiving
@@ -128,12 +129,21 @@ def test_validated_eval_overrides_are_valid_config_overrides():
         executed = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
         settings = scales | TASK_GUIDANCE.get(task, {})
         assert eval_overrides(task) == executed | {f"guidance.{k}": v for k, v in settings.items()}
-        # The benchmark's base (POLICY_FLAGS, default horizon) accepts the executed-action count.
-        RagDiffConfig(**POLICY_FLAGS, **executed, pretrained_backbone_weights=None)
+        # Each task's base (its policy flags, default horizon) accepts the executed-action count.
+        RagDiffConfig(**policy_flags(task), **executed, pretrained_backbone_weights=None)
     with pytest.raises(ValueError, match="n_action_steps"):
         RagDiffConfig(**POLICY_FLAGS, n_action_steps=16, pretrained_backbone_weights=None)
     for task, settings in TASK_GUIDANCE.items():
         GuidanceConfig(**settings).validate()
+
+
+def test_a_tasks_policy_flags_reach_lerobot_train(tmp_path):
+    from lerobot_ragdiff.bench.pipeline import TaskPipeline
+
+    for task, extra in TASK_POLICY_FLAGS.items():
+        args = TaskPipeline(task, BUDGETS["full"], tmp_path).train_args()
+        assert all(f"--policy.{k}={v}" in args for k, v in extra.items())
+        assert all(f"--policy.{k}={v}" in args for k, v in POLICY_FLAGS.items() if k not in extra)
 
 
 def test_drink_choice_targets_are_the_drinks_positions_and_choice_done_their_held_flags():

@@ -57,6 +57,24 @@ def test_shapes_and_all_parameters_train(cameras, layout):
     assert tokens.shape == (3, config.n_obs_steps * per_step, config.d_model)
 
 
+@pytest.mark.parametrize("layers", [0, 1])
+def test_obs_encoder_mixes_the_context_tokens(layers):
+    torch.manual_seed(0)
+    config = make_config(obs_encoder_layers=layers)
+    policy = RagDiffPolicy(config)
+    batch = make_batch(config)
+    batch[ACT] = torch.randn(3, config.horizon, 3)
+    policy.forward(batch)[0].backward()
+    assert [n for n, p in policy.named_parameters() if p.grad is None] == []
+    assert any(".encoder." in n for n, _ in policy.named_parameters()) is bool(layers)
+    policy.eval()
+    moved = dict(batch, **{STATE: batch[STATE] + 1.0})
+    tokens, tokens_moved = policy.model.context_tokens(batch), policy.model.context_tokens(moved)
+    env_tokens = slice(1, None, 2)  # per_modality, step-major: state, env, state, env
+    # Without the encoder a state change cannot reach the environment-state tokens; with it, it does.
+    assert torch.allclose(tokens[:, env_tokens], tokens_moved[:, env_tokens]) is (layers == 0)
+
+
 def test_select_action_queue_semantics():
     config = make_config()
     policy = RagDiffPolicy(config).eval()
@@ -189,6 +207,7 @@ def test_prompt_training_uses_a_neighbour_of_another_episode_and_masks_the_rest(
         ({"noise_scheduler_type": "PNDM"}, "noise_scheduler_type"),
         ({"prompt_training": 1.5}, "prompt_training"),
         ({"prompt_training": -0.1}, "prompt_training"),
+        ({"obs_encoder_layers": -1}, "obs_encoder_layers"),
     ],
 )
 def test_validation_names_the_bad_field(overrides, field):

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, LANGUAGE_TASK, POLICY_FLAGS, TASK_GUIDANCE, Budget, env_flags,
-                    make_env_config, task_slug)
+from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, LANGUAGE_TASK, TASK_GUIDANCE, Budget, env_flags, make_env_config,
+                    policy_flags, task_slug)
 
 BIN = Path(sys.executable).parent
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
@@ -115,7 +115,7 @@ class TaskPipeline:
         steps = b.steps_for(self.task)
         constraint = json.dumps(population_constraint(self.task))
         out = self.dir / "train"
-        policy = [f"--policy.{k}={v}" for k, v in POLICY_FLAGS.items()]
+        policy = [f"--policy.{k}={v}" for k, v in policy_flags(self.task).items()]
         policy += [f"--policy.guidance.{k}={json.dumps(v)}" for k, v in TASK_GUIDANCE.get(self.task, {}).items()]
         return [str(BIN / "lerobot-train"), f"--dataset.repo_id={self.repo_id}", f"--dataset.root={self.dataset_root}",
                 "--policy.type=ragdiff", "--policy.device=cpu", "--policy.push_to_hub=false",

@@ -28,6 +28,16 @@ POLICY_FLAGS = {
     "noise_scheduler_type": "DDIM", "num_inference_steps": 10,
     "optimizer_lr": 2e-4, "scheduler_warmup_steps": 300,
 }
+# Per-task additions to POLICY_FLAGS. PushT's pushes depend on where the agent is relative to the T,
+# two context tokens (agent state, T keypoints) that the linear embeddings leave for the denoiser's
+# cross-attention to combine; an encoder lets them attend to each other first. On validation episodes,
+# 3,000 steps on the same data, DP's mean max coverage was 0.17 with it against 0.10 without (docs).
+TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2}}
+
+
+def policy_flags(task: str) -> dict:
+    """`--policy.*` flags of `lerobot-train` for `task`'s base."""
+    return POLICY_FLAGS | TASK_POLICY_FLAGS.get(task, {})
 
 
 # Guidance scales per task, chosen on validation episodes (env seeds 5000+, never the benchmark's; see
