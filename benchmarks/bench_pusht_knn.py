@@ -1,0 +1,91 @@
+"""A nearest-neighbour reference for constrained PushT: replay the next actions of the demonstration
+frame nearest to the current observation, on the validation seeds the base policies are tuned on.
+
+It reads exactly what DP reads (agent position and T keypoints, min-max normalised with the dataset's
+stats, the last observation only) and learns nothing, so it shows what the demonstrations support
+without training: a DP base that scores below it is limited by training, not by its data.
+
+    .venv/bin/python benchmarks/bench_pusht_knn.py --dataset_root=outputs/bench_full/pusht_constrained/dataset \
+        [--episodes=20] [--n_action_steps=8]
+
+Prints one line: mean max coverage (PushT's score), success (coverage > 0.95), and violation rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+from lerobot_ragdiff.bench import tasks  # noqa: E402
+from lerobot_ragdiff.evaluation import make_env  # noqa: E402
+
+VALIDATION_SEED = 5000  # benchmarks/bench_validation.py's seeds, never the benchmark's own
+KEYS = ("observation.state", "observation.environment_state")
+
+
+class NearestFrame:
+    """The demonstrations' frames as points (normalised state, environment state) and their actions."""
+
+    def __init__(self, root: Path):
+        ds = LeRobotDataset("local/bench_pusht_constrained", root=root)
+        table = ds.hf_dataset.with_format("numpy")
+        self.stats = {k: (np.asarray(ds.meta.stats[k]["min"]), np.asarray(ds.meta.stats[k]["max"])) for k in KEYS}
+        self.points = np.concatenate([self._norm(k, np.stack(table[k])) for k in KEYS], axis=1)
+        self.actions = np.stack(table["action"])
+        self.episode = np.asarray(table["episode_index"])
+
+    def _norm(self, key: str, x: np.ndarray) -> np.ndarray:
+        lo, hi = self.stats[key]
+        return 2 * (x - lo) / np.maximum(hi - lo, 1e-8) - 1
+
+    def chunk(self, obs: dict, n: int) -> np.ndarray:
+        x = np.concatenate([self._norm(KEYS[0], obs["agent_pos"]), self._norm(KEYS[1], obs["environment_state"])])
+        i = j = int(np.argmin(((self.points - x) ** 2).sum(axis=1)))
+        out = []
+        for _ in range(n):  # the frame's next n actions, holding its episode's last one
+            out.append(self.actions[j])
+            if j + 1 < len(self.actions) and self.episode[j + 1] == self.episode[i]:
+                j += 1
+        return np.stack(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset_root", type=Path, required=True, help="a recorded pusht_constrained dataset")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--n_action_steps", type=int, default=8, help="actions replayed per lookup")
+    args = parser.parse_args()
+    if args.episodes <= 0 or args.n_action_steps <= 0:
+        raise SystemExit("--episodes and --n_action_steps must be positive")
+    if not (args.dataset_root / "meta" / "info.json").exists():
+        raise SystemExit(f"No LeRobotDataset at {args.dataset_root} (no meta/info.json)")
+    reference = NearestFrame(args.dataset_root)
+    env = make_env(tasks.make_env_config(tasks.PUSHT))
+    rows = []
+    for seed in tqdm(range(VALIDATION_SEED, VALIDATION_SEED + args.episodes), desc="kNN episodes"):
+        obs, info = env.reset(seed=seed)
+        best, done = 0.0, False
+        while not done:
+            for action in reference.chunk(obs, args.n_action_steps):
+                obs, _, terminated, truncated, info = env.step(action)
+                best = max(best, float(info["coverage"]))
+                done = terminated or truncated
+                if done:
+                    break
+        rows.append((best, bool(info["is_success"]), info["force_violation_rate"], info["afford_violation_rate"]))
+    cov, ok, force, afford = (np.asarray(c, dtype=float) for c in zip(*rows, strict=True))
+    print(f"kNN reference, {len(reference.points)} frames, {args.n_action_steps} actions per lookup, "
+          f"{args.episodes} episodes (seeds {VALIDATION_SEED}-{VALIDATION_SEED + args.episodes - 1}): "
+          f"mean max coverage {cov.mean():.2f} ± {cov.std():.2f}, success {ok.mean():.2f}, "
+          f"force {force.mean():.2f}, afford {afford.mean():.2f}")
+
+
+if __name__ == "__main__":
+    main()
