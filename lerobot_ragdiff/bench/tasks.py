@@ -44,6 +44,10 @@ def policy_flags(task: str) -> dict:
 # docs/benchmarks.md) and applied to every sampler mode. A task not listed keeps the checkpoint's
 # defaults (attn_scale 1, value_scale 0.3).
 GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
+    # PushT (run O's base, 40 validation episodes; DP mean max coverage 0.23, force 0.50): RAG-Diff
+    # 0.21 / 0.15 / 0.10 at attn_scale 0 / 0.3 / 1 (force 0.49 / 0.57 / 0.53); value 1 instead of the
+    # default 0.3 changed nothing at attn 0 (0.21 / 0.50).
+    "pusht_constrained": {"attn_scale": 0.0},
     # Chosen on run E's 4,000-step base (80 validation episodes): every point tried cost some success,
     # the light ones alike (0.65-0.66 against DP's 0.71), and value 0.1 lowered the force rate most.
     # The afford cost is in m^2 (depth inside the patch, squared): 1 cm inside costs 1e-4 per step where
