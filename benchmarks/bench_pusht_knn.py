@@ -3,7 +3,8 @@ frame nearest to the current observation, on the validation seeds the base polic
 
 It reads exactly what DP reads (agent position and T keypoints, min-max normalised with the dataset's
 stats, the last observation only) and learns nothing, so it shows what the demonstrations support
-without training: a DP base that scores below it is limited by training, not by its data.
+without training: a DP base that scores below it is limited by its learning (steps, model), not by
+its data.
 
     .venv/bin/python benchmarks/bench_pusht_knn.py --dataset_root=outputs/bench_full/pusht_constrained/dataset \
         [--episodes=20] [--n_action_steps=8]

@@ -199,8 +199,8 @@ class RagDiffConfig(DiffusionConfig):
         obs_encoder_layers: Transformer encoder layers (self-attention over the context tokens, then an
             MLP; the width, heads and dropout above) between the token embeddings and the denoiser's
             cross-attention, like Chi et al.'s `n_cond_layers`. 0 (default): the context tokens are the
-            linear embeddings themselves, and the denoiser's cross-attention and MLPs are the only
-            place where state and environment state meet.
+            linear embeddings themselves (with "per_modality" tokens the denoiser's cross-attention
+            and MLPs are then the only place where state and environment state meet).
         prompt_training: Fraction of training samples whose cross-attention memory also holds prompt
             tokens P, built exactly as I-Atten builds them from a retrieved snippet, from the batch's
             most similar sample of another episode (cosine of the mean context tokens). 0 (default): the

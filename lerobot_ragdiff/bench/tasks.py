@@ -13,8 +13,8 @@ PUSHT = "pusht_constrained"
 CAREGIVING_TASKS = ("BedBathing-v0", "MedicineHandover-v0", "Serving-v0", "ShelfCleaning-v0", "DrinkFetching-v0")
 TASKS = (PUSHT, *CAREGIVING_TASKS)
 MODES = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
-# Modes that read PrefMem. The others are the paper's baselines (DP, CG-DP, SR, V-DP): they see only
-# what the user states on the preference channel.
+# Modes that read PrefMem. The others (DP, CG-DP, SR, V-DP) see only what the user states on the
+# preference channel.
 MEMORY_MODES = ("iatten", "ragdiff", "ragdiff_guard")
 # The paper's baselines (Sec. V-B): RAG-Diff's targets are set against these. I-Atten DP and V-DP are its
 # ablations (RAG-Diff without value guidance, without I-Atten); the report shows them beside.
@@ -30,8 +30,9 @@ POLICY_FLAGS = {
 }
 # Per-task additions to POLICY_FLAGS. PushT's pushes depend on where the agent is relative to the T,
 # two context tokens (agent state, T keypoints) that the linear embeddings leave for the denoiser's
-# cross-attention to combine; an encoder lets them attend to each other first. On validation episodes,
-# 3,000 steps on the same data, DP's mean max coverage was 0.17 with it against 0.10 without (docs).
+# cross-attention to combine; an encoder lets them attend to each other first. With it, run O's
+# 8,000-step base scored a mean max coverage of 0.23 on 40 validation episodes, against 0.10 for an
+# encoder-less 8,000-step checkpoint; on the benchmark's episodes 0.21 against run D's 0.19 (docs).
 TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2}}
 
 
