@@ -21,11 +21,14 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from lerobot_ragdiff.bench import tasks  # noqa: E402
 from lerobot_ragdiff.evaluation import make_env  # noqa: E402
+from lerobot_ragdiff.normalization import PolicyStatistics  # noqa: E402
 
 VALIDATION_SEED = 5000  # benchmarks/bench_validation.py's seeds, never the benchmark's own
 KEYS = ("observation.state", "observation.environment_state")
@@ -37,14 +40,17 @@ class NearestFrame:
     def __init__(self, root: Path):
         ds = LeRobotDataset("local/bench_pusht_constrained", root=root)
         table = ds.hf_dataset.with_format("numpy")
-        self.stats = {k: (np.asarray(ds.meta.stats[k]["min"]), np.asarray(ds.meta.stats[k]["max"])) for k in KEYS}
+        # The policy's own map (LeRobot's MIN_MAX normaliser), so the points are the base's inputs.
+        features = {key: PolicyFeature(type_, tuple(ds.meta.features[key]["shape"]))
+                    for key, type_ in zip(KEYS, (FeatureType.STATE, FeatureType.ENV), strict=True)}
+        self.stats = PolicyStatistics(features, {FeatureType.STATE: NormalizationMode.MIN_MAX,
+                                                 FeatureType.ENV: NormalizationMode.MIN_MAX}, ds.meta.stats)
         self.points = np.concatenate([self._norm(k, np.stack(table[k])) for k in KEYS], axis=1)
         self.actions = np.stack(table["action"])
         self.episode = np.asarray(table["episode_index"])
 
     def _norm(self, key: str, x: np.ndarray) -> np.ndarray:
-        lo, hi = self.stats[key]
-        return 2 * (x - lo) / np.maximum(hi - lo, 1e-8) - 1
+        return self.stats.normalize(torch.as_tensor(x, dtype=torch.float32), key).numpy()
 
     def chunk(self, obs: dict, n: int) -> np.ndarray:
         x = np.concatenate([self._norm(KEYS[0], obs["agent_pos"]), self._norm(KEYS[1], obs["environment_state"])])

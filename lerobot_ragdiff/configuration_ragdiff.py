@@ -256,14 +256,13 @@ class RagDiffConfig(DiffusionConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("d_model", "n_layers", "n_heads", "dim_feedforward", "n_obs_steps", "horizon",
-                     "n_action_steps", "num_train_timesteps"):
+        sizes = {name: 1 for name in ("d_model", "n_layers", "n_heads", "dim_feedforward", "n_obs_steps", "horizon",
+                                      "n_action_steps", "num_train_timesteps")} | {"obs_encoder_layers": 0}
+        for name, least in sizes.items():
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"`{name}` must be a positive integer. Got {value!r}.")
-        if (not isinstance(self.obs_encoder_layers, int) or isinstance(self.obs_encoder_layers, bool)
-                or self.obs_encoder_layers < 0):
-            raise ValueError(f"`obs_encoder_layers` must be a non-negative integer. Got {self.obs_encoder_layers!r}.")
+            if not isinstance(value, int) or isinstance(value, bool) or value < least:
+                kind = "positive" if least else "non-negative"
+                raise ValueError(f"`{name}` must be a {kind} integer. Got {value!r}.")
         if self.d_model % self.n_heads != 0:
             raise ValueError(
                 f"`d_model` ({self.d_model}) must be divisible by `n_heads` ({self.n_heads})."

@@ -107,6 +107,18 @@ def test_report_counts_a_lifted_drink_beside_the_named_drinks_success():
     assert "drink_lifted" not in summarise(older)  # cells recorded before the flag existed
 
 
+def test_episode_records_keep_the_envs_recorded_flags_only():
+    from lerobot_ragdiff.bench.protocols import episode_record
+
+    result = EpisodeResult(seed=0, success=False, steps=0, force_violation_rate=0.0, afford_violation_rate=0.0,
+                           progress=0.0)
+    result.info = {"drink_lifted": True, "held": 1}
+    record = episode_record(result)
+    assert record["drink_lifted"] is True and "held" not in record
+    result.info = {}
+    assert "drink_lifted" not in episode_record(result)  # envs without the flag: no field
+
+
 def test_report_of_a_language_only_run_writes_only_its_own_plot(tmp_path):
     store = CellStore(tmp_path)
     store.save({"task": "DrinkFetching-v0", "protocol": "language", "mode": "dp",

@@ -58,6 +58,11 @@ def load_memory(memory_root: Path):
     return PrefMem.load(memory_root)
 
 
+# Per-episode flags of an env's final info that results.json keeps beside the figures (DrinkFetching:
+# either drink lifted, named or not).
+RECORDED_INFO = ("drink_lifted",)
+
+
 def episode_record(result: EpisodeResult, **extra) -> dict:
     """What results.json keeps of an episode: its figures, seeds and per-step traces."""
     return result.summary() | {
@@ -68,7 +73,7 @@ def episode_record(result: EpisodeResult, **extra) -> dict:
         "in_region": [int(v) for v in result.in_region],
         "contact": [int(v) for v in result.contacts],
         "force_violation": [int(v) for v in result.force_violations],
-    } | ({"drink_lifted": bool(result.info["drink_lifted"])} if "drink_lifted" in result.info else {}) | extra
+    } | {key: result.info[key] for key in RECORDED_INFO if key in result.info} | extra
 
 
 def violation_after(result: EpisodeResult, step: int) -> float:
