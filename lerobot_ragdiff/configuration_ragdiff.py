@@ -18,6 +18,7 @@ OBS_TOKEN_LAYOUTS = ("per_modality", "per_step")
 # dp = plain DP, cg = classifier guidance (CG-DP), sr = sample-and-rank, iatten = I-Atten only,
 # value = value guidance only (V-DP), ragdiff = I-Atten + value, ragdiff_guard = ragdiff + hard guardrail.
 SAMPLERS = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
+FORCE_MODELS = ("transition", "contact")
 ENCODERS = ("policy", "clip", "siglip")
 INDEX_KINDS = ("auto", "exact", "faiss")
 
@@ -207,6 +208,22 @@ class RagDiffConfig(DiffusionConfig):
             base never sees prompts in training and I-Atten is training-free, as in the paper; > 0: the
             base learns to read a neighbouring demonstration's window and chunk as a hint, so retrieved
             snippets are not out of distribution at inference.
+        force_head: Train the force model g_phi of the force value function when the dataset has
+            `observation.force`.
+        force_model: What g_phi is. "transition" (default, the form of earlier checkpoints): the force
+            measured one step after action a_t in state s_t, from (s_t, a_t), evaluated on every chunk
+            step with the current state. "contact": the force with the tool at position x in the scene
+            (`observation.environment_state`), learned from each observation's measured position and
+            force, and evaluated at the positions the chunk commands (the action's first
+            len(force_position_dims) dimensions). Use it where actions are position targets that the
+            tool tracks, and the force follows from where the tool is (a compliant tool pressed
+            against a surface).
+        force_position_dims: For force_model="contact": the `observation.state` dimensions holding the
+            tool position that action dimensions 0, 1, ... command (the caregiving TCP: [0, 1, 2]).
+        aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;
+            None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
+            nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
+            per mm of commanded height at 2e-4, 0.20 at 1e-3; the sponge is a 0.5 N/mm spring).
     """
 
     # LeRobot's diffusion mapping leaves `observation.environment_state` un-normalised (no ENV entry);
@@ -243,9 +260,12 @@ class RagDiffConfig(DiffusionConfig):
     memory: MemoryConfig = field(default_factory=MemoryConfig)
 
     # Auxiliary heads, trained on detached inputs so they cannot change the denoiser.
-    force_head: bool = True  # g_phi(s, a) -> f, trained when the dataset has `observation.force`
+    force_head: bool = True
+    force_model: str = "transition"
+    force_position_dims: tuple[int, ...] | None = None
     aux_hidden_dim: int = 256
     aux_loss_weight: float = 1.0
+    aux_lr: float | None = None
 
     # Wrap a LeRobot `diffusion` (U-Net) checkpoint as the frozen base instead of the transformer.
     base_policy_path: str | None = None
@@ -289,6 +309,18 @@ class RagDiffConfig(DiffusionConfig):
                 f"in the predicted chunk). Got n_action_steps={self.n_action_steps}, "
                 f"horizon={self.horizon}, n_obs_steps={self.n_obs_steps}."
             )
+        if self.aux_lr is not None and not (isinstance(self.aux_lr, (int, float)) and 0 < self.aux_lr < float("inf")):
+            raise ValueError(f"`aux_lr` must be a positive, finite learning rate or None. Got {self.aux_lr!r}.")
+        if self.force_model not in FORCE_MODELS:
+            raise ValueError(f"`force_model` must be one of {FORCE_MODELS}. Got {self.force_model!r}.")
+        dims = self.force_position_dims
+        if dims is not None and (not isinstance(dims, (list, tuple)) or not dims or any(
+                isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in dims) or len(set(dims)) != len(dims)):
+            raise ValueError("`force_position_dims` must be a non-empty list of distinct, non-negative "
+                             f"`observation.state` indices. Got {dims!r}.")
+        if self.force_model == "contact" and dims is None:
+            raise ValueError("`force_model=contact` needs `force_position_dims`: the `observation.state` "
+                             "indices of the tool position the actions command (e.g. [0, 1, 2]).")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"`sampler` must be one of {SAMPLERS}. Got {self.sampler!r}.")
         self.guidance.validate()

@@ -1,6 +1,9 @@
 """Auxiliary heads trained by `lerobot-train` beside the denoiser, on detached inputs.
 
-- `ForcePredictor` g_phi(s, a) -> f: the differentiable force model of the force value function (eq. 9).
+- `ForcePredictor` g_phi(s, a) -> f: the differentiable force model of the force value function (eq. 9),
+  a transition model: the force one step after action a is issued in state s.
+- `ContactForceModel` g_phi(x, e) -> f: the same role as a contact model: the force with the tool at
+  position x in scene e, evaluated at the positions the chunk commands.
 - `ConstraintClassifier` c_psi(A^k, k, C): predicts the violation cost of the clean chunk under the
   training-time constraint from the noisy chunk; its input gradient is the CG-DP baseline's guidance.
 Both see only detached tensors, so their losses cannot change the denoiser's gradients.
@@ -32,6 +35,27 @@ class ForcePredictor(nn.Module):
         """state (..., S), action (..., A) -> force (...)."""
         state = state.expand(*action.shape[:-1], state.shape[-1])
         return self.net(torch.cat([state, action], dim=-1)).squeeze(-1)
+
+
+class ContactForceModel(nn.Module):
+    """MLP on (tool position, environment state) -> normalised contact-force magnitude at that moment.
+
+    Trained on every observation step's measured position and force, so the target is a function of
+    where the tool is, not a response to what the demonstrator did next: in force-regulated
+    demonstrations the commanded height follows the measured force (pressing harder is met by lifting),
+    and a transition model fitted to those pairs learns almost no dependence on the command.
+    """
+
+    def __init__(self, position_dim: int, env_dim: int, hidden: int):
+        super().__init__()
+        self.net = _mlp(position_dim + env_dim, hidden, 1)
+
+    def forward(self, position: Tensor, env: Tensor | None) -> Tensor:
+        """position (..., P), env (..., E) or None -> force (...)."""
+        if env is None:
+            return self.net(position).squeeze(-1)
+        env = env.expand(*position.shape[:-1], env.shape[-1])
+        return self.net(torch.cat([position, env], dim=-1)).squeeze(-1)
 
 
 class ConstraintClassifier(nn.Module):

@@ -27,7 +27,7 @@ from lerobot.utils.import_utils import require_package
 
 from .configuration_ragdiff import RagDiffConfig
 from .constraints import avoid_sdf, preference_cost
-from .heads import ConstraintClassifier, ForcePredictor
+from .heads import ConstraintClassifier, ContactForceModel, ForcePredictor
 from .memory.encoders import PolicyEncoder
 from .normalization import PolicyStatistics
 from .preference_codecs import decode_batch
@@ -70,8 +70,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         force_ft = config.input_features.get(OBS_FORCE)
         self.force_head = None
         if config.force_head and force_ft is not None:
-            self.force_head = ForcePredictor(self._state_feature_dim(), config.action_feature.shape[0],
-                                             config.aux_hidden_dim)
+            self.force_head = self._make_force_head()
         self.cg_classifier = None
         if config.guidance.train_constraint is not None:
             self.cg_classifier = ConstraintClassifier(config.horizon, config.action_feature.shape[0],
@@ -82,7 +81,12 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     # --- LeRobot policy interface ----------------------------------------------------------------------
     def get_optim_params(self) -> dict:
-        return [p for p in self.parameters() if p.requires_grad]
+        params = [p for p in self.parameters() if p.requires_grad]
+        heads = {id(p) for head in (self.force_head, self.cg_classifier) if head is not None for p in head.parameters()}
+        if self.config.aux_lr is None or not heads:
+            return params
+        return [{"params": [p for p in params if id(p) not in heads]},
+                {"params": [p for p in params if id(p) in heads], "lr": self.config.aux_lr}]
 
     def reset(self):
         """Clear observation and action queues and the episode's stated preferences. Call on `env.reset()`."""
@@ -170,11 +174,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         info = {"diffusion_loss": loss.item()}
         total = loss
         if self.force_head is not None and OBS_FORCE in batch:
-            # Pair (s_t, a_t) with the force measured at the next observation.
-            nxt = min(1, self.config.n_obs_steps - 1)
-            pred = self.force_head(self._state_features(batch, step=0).detach(), batch[ACTION][:, 0].detach())
-            target = batch[OBS_FORCE][:, nxt].detach()
-            force_loss = F.mse_loss(pred, target.reshape(target.shape[0], -1)[:, 0])
+            force_loss = self._force_loss(batch)
             total = total + self.config.aux_loss_weight * force_loss
             info["force_loss"] = force_loss.item()
         if self.cg_classifier is not None:
@@ -184,6 +184,51 @@ class RagDiffPolicy(PreTrainedPolicy):
         return total, info
 
     # --- auxiliary heads --------------------------------------------------------------------------------
+    def _make_force_head(self) -> nn.Module:
+        cfg = self.config
+        action_dim = cfg.action_feature.shape[0]
+        if cfg.force_model == "transition":
+            return ForcePredictor(self._state_feature_dim(), action_dim, cfg.aux_hidden_dim)
+        dims, state_dim = list(cfg.force_position_dims), cfg.robot_state_feature.shape[0]
+        if max(dims) >= state_dim or len(dims) > action_dim:
+            raise ValueError(
+                f"`force_position_dims` {dims} must index `observation.state` (dimension {state_dim}) and "
+                f"name at most one state dimension per action dimension (the action has {action_dim}).")
+        env_dim = cfg.env_state_feature.shape[0] if cfg.env_state_feature else 0
+        return ContactForceModel(len(dims), env_dim, cfg.aux_hidden_dim)
+
+    def _force_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        measured = batch[OBS_FORCE].detach()
+        if self.config.force_model == "contact":
+            # Every observation step: the force measured with the tool where it was.
+            env = batch[OBS_ENV_STATE].detach() if self.config.env_state_feature else None
+            pred = self.force_head(batch[OBS_STATE][..., list(self.config.force_position_dims)].detach(), env)
+            return F.mse_loss(pred, measured.reshape(pred.shape))
+        # Pair (s_t, a_t) with the force measured at the next observation.
+        nxt = min(1, self.config.n_obs_steps - 1)
+        pred = self.force_head(self._state_features(batch, step=0).detach(), batch[ACTION][:, 0].detach())
+        return F.mse_loss(pred, measured[:, nxt].reshape(pred.shape))
+
+    def _force_fn(self, state: Tensor):
+        """g_phi as the value functions use it: normalised chunk (B, T, A) -> predicted force in
+        physical units (B, T), given the normalised state features (B, 1, F) of the chunk's context."""
+        if self.config.force_model == "transition":
+            def normalised(x: Tensor) -> Tensor:
+                return self.force_head(state, x)
+        else:
+            dims, n_state = list(self.config.force_position_dims), self.config.robot_state_feature.shape[0]
+            env = state[..., n_state:] if self.config.env_state_feature else None
+            current = self.stats.unnormalize(state[..., :n_state], OBS_STATE)
+
+            def normalised(x: Tensor) -> Tensor:
+                # The tool tracks its targets, so step tau's force is the force at the commanded
+                # position, written in the state's own normalisation.
+                s = current.expand(*x.shape[:-1], n_state).clone()
+                s[..., dims] = self.stats.unnormalize(x, ACTION)[..., : len(dims)]
+                return self.force_head(self.stats.normalize(s, OBS_STATE)[..., dims], env)
+
+        return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+
     def _state_feature_dim(self) -> int:
         dim = self.config.robot_state_feature.shape[0]
         if self.config.env_state_feature:
@@ -281,8 +326,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             forces = None
             if self.force_head is not None and any(p is not None and p.force_threshold for p in preferences):
                 # clone(): `state` may be an inference-mode tensor (lerobot-eval).
-                f_norm = self.force_head(state.clone().repeat_interleave(repeats, 0)[:, None, :], x0[:, n_past:])
-                forces = self.stats.unnormalize(f_norm.unsqueeze(-1), OBS_FORCE).squeeze(-1)
+                forces = self._force_fn(state.clone().repeat_interleave(repeats, 0)[:, None, :])(x0[:, n_past:])
             if all(p == preferences[0] for p in preferences) and preferences[0] is not None \
                     and not preferences[0].is_empty:
                 # One preference for the whole batch (the usual case): one vectorised cost.
@@ -316,9 +360,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             for i, pref in enumerate(preferences):
                 a_norm = chunk[i : i + 1].clone()
                 if pref is not None and pref.force_threshold and self.force_head is not None:
-                    s_i = state[i : i + 1, None, :].clone()
-                    force = lambda x: self.stats.unnormalize(  # noqa: E731
-                        self.force_head(s_i, x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+                    force = self._force_fn(state[i : i + 1, None, :].clone())
                     for _ in range(g.guard_iters):
                         excess = torch.clamp(force(a_norm) - pref.force_threshold, min=0.0)
                         if not (excess > 0).any():

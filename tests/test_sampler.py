@@ -22,6 +22,7 @@ from lerobot_ragdiff.constraints import (
     sdf_sphere,
     sdf_union,
 )
+from lerobot_ragdiff.heads import ContactForceModel
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 from lerobot_ragdiff.preferences import Preference, Region
 from lerobot_ragdiff.sampling import ChunkGuidance, ReverseDiffusion, tweedie_x0
@@ -216,13 +217,24 @@ def test_extreme_scales_never_produce_nan():
     assert torch.isfinite(out).all()
 
 
-def test_auxiliary_losses_leave_the_denoisers_gradients_untouched():
-    inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (2,)),
-              "observation.environment_state": PolicyFeature(FeatureType.ENV, (6,)),
-              "observation.force": PolicyFeature(FeatureType.STATE, (1,))}
+FORCE_INPUTS = {"observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+                "observation.environment_state": PolicyFeature(FeatureType.ENV, (6,)),
+                "observation.force": PolicyFeature(FeatureType.STATE, (1,))}
+
+
+def force_stats(action_lo=0.0, action_hi=5.0):
     stats = {k: {"min": torch.zeros(f.shape), "max": torch.ones(f.shape) * 5, "mean": torch.zeros(f.shape),
-                 "std": torch.ones(f.shape)} for k, f in {**inputs, "action": PolicyFeature(FeatureType.ACTION, (3,))}.items()}
-    config = make_config(input_features=inputs, guidance=GuidanceConfig(
+                 "std": torch.ones(f.shape)} for k, f in FORCE_INPUTS.items()}
+    stats["action"] = {"min": torch.full((3,), action_lo), "max": torch.full((3,), action_hi),
+                       "mean": torch.zeros(3), "std": torch.ones(3)}
+    return stats
+
+
+@pytest.mark.parametrize("force_model", ["transition", "contact"])
+def test_auxiliary_losses_leave_the_denoisers_gradients_untouched(force_model):
+    inputs, stats = FORCE_INPUTS, force_stats()
+    config = make_config(input_features=inputs, force_model=force_model,
+                         force_position_dims=[0, 1] if force_model == "contact" else None, guidance=GuidanceConfig(
         train_constraint={"regions": [{"kind": "circle", "center": [1, 1], "radius": 1}], "force_threshold": 2}))
     policy = RagDiffPolicy(config, dataset_stats=stats)
     assert policy.force_head is not None and policy.cg_classifier is not None
@@ -250,6 +262,62 @@ def test_auxiliary_losses_leave_the_denoisers_gradients_untouched():
     policy.zero_grad()
     policy.forward(batch)[0].backward()
     assert [n for n, p in policy.named_parameters() if p.grad is None] == []
+
+
+def test_contact_force_model_is_read_at_the_commanded_positions():
+    # Actions and states are normalised with different ranges; g_phi here reads the first position
+    # coordinate in the state's normalisation, so its force in physical units is the commanded
+    # coordinate itself (both in [0, 5]), whatever the tool's current position.
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[1, 0])
+    policy = RagDiffPolicy(config, dataset_stats=force_stats(action_lo=-2.0, action_hi=8.0))
+    assert isinstance(policy.force_head, ContactForceModel)
+    head = torch.nn.Linear(2 + 6, 1)
+    with torch.no_grad():
+        head.weight.zero_()
+        head.weight[0, 0] = 1.0  # position feature 0 = state dim 1, commanded by action dim 0
+        head.bias.zero_()
+    policy.force_head.net = head
+    commanded = torch.tensor([[[0.5, 4.0, 1.0], [3.0, 0.0, 2.0]]])  # physical, (1, T=2, 3)
+    x = policy.stats.normalize(commanded, "action")
+    for current in (torch.tensor([-1.0, 1.0]), torch.tensor([0.3, -0.7])):  # normalised state
+        state = torch.cat([current, torch.zeros(6)]).view(1, 1, 8)
+        torch.testing.assert_close(policy._force_fn(state)(x), torch.tensor([[0.5, 3.0]]))
+    # The gradient reaches the commanded coordinate (what value guidance needs) and nothing else.
+    x = x.clone().requires_grad_(True)
+    policy._force_fn(torch.zeros(1, 1, 8))(x).sum().backward()
+    assert x.grad[..., 0].abs().min() > 0 and x.grad[..., 1:].abs().max() == 0
+
+
+def test_aux_lr_puts_the_heads_in_their_own_param_group():
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
+                         aux_lr=1e-3, guidance=GuidanceConfig(train_constraint={"force_threshold": 2}))
+    policy = RagDiffPolicy(config, dataset_stats=force_stats())
+    base, heads = config.get_optimizer_preset().build(policy.get_optim_params()).param_groups
+    assert (base["lr"], heads["lr"]) == (config.optimizer_lr, 1e-3)
+    head_params = {id(p) for m in (policy.force_head, policy.cg_classifier) for p in m.parameters()}
+    assert {id(p) for p in heads["params"]} == head_params
+    assert len(base["params"]) + len(heads["params"]) == len(list(policy.parameters()))
+    # None keeps one group at the policy's lr, as before.
+    config = make_config(input_features=FORCE_INPUTS)
+    groups = config.get_optimizer_preset().build(RagDiffPolicy(config, dataset_stats=force_stats())
+                                                  .get_optim_params()).param_groups
+    assert len(groups) == 1 and groups[0]["lr"] == config.optimizer_lr
+    for bad in (0.0, -1e-3, float("nan")):
+        with pytest.raises(ValueError, match="aux_lr"):
+            RagDiffConfig(device="cpu", aux_lr=bad)
+
+
+def test_bad_force_model_config_is_a_clear_error():
+    with pytest.raises(ValueError, match="force_model"):
+        RagDiffConfig(device="cpu", force_model="spring")
+    with pytest.raises(ValueError, match="force_position_dims"):
+        RagDiffConfig(device="cpu", force_model="contact")
+    for dims in ([], [0, 0], [-1], [True]):
+        with pytest.raises(ValueError, match="force_position_dims"):
+            RagDiffConfig(device="cpu", force_model="contact", force_position_dims=dims)
+    with pytest.raises(ValueError, match="must index `observation.state`"):  # the state has 2 dims
+        RagDiffPolicy(make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 2]),
+                      dataset_stats=force_stats())
 
 
 def test_bad_guidance_config_names_the_field():
