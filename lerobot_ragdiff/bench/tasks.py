@@ -33,7 +33,13 @@ POLICY_FLAGS = {
 # cross-attention to combine; an encoder lets them attend to each other first. With it, run O's
 # 8,000-step base scored a mean max coverage of 0.23 on 40 validation episodes, against 0.10 for an
 # encoder-less 8,000-step checkpoint; on the benchmark's episodes 0.21 against run D's 0.19 (docs).
-TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2}}
+# The wiping tasks' g_phi is a contact model of the TCP position (docs/sampler.md), trained at its own
+# learning rate: on ShelfCleaning's demonstrations its slope in the commanded height is 0.20 N/mm
+# where the transition model's was 0.033 (the sponge: 0.5), and RAG-Diff's force rate on validation
+# episodes fell from 0.78x DP's to 0.43x at DP's success (run P, docs).
+CONTACT_FORCE_MODEL = {"force_model": "contact", "force_position_dims": [0, 1, 2], "aux_lr": 1e-3}
+TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2}, "ShelfCleaning-v0": CONTACT_FORCE_MODEL,
+                                      "BedBathing-v0": CONTACT_FORCE_MODEL}
 
 
 def policy_flags(task: str) -> dict:
@@ -53,10 +59,15 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     # the light ones alike (0.65-0.66 against DP's 0.71), and value 0.1 lowered the force rate most.
     # The afford cost is in m^2 (depth inside the patch, squared): 1 cm inside costs 1e-4 per step where
     # 1 N over the limit costs 1, and at lambda_afford 1 it moved nothing; 3000 lowered the afford rate.
-    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
+    # On run P's base (a contact force model; 80 episodes, DP 0.78 / force 0.34) value 0.05 gave 0.74 /
+    # 0.20 and 0.1 0.64 / 0.12 (40 episodes: 0.03 0.68 / 0.24, 0.3 0.17 / 0.02): the steeper g_phi
+    # makes the same scale stronger, so 0.05, the highest success.
+    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.05, "lambda_afford": 3000.0},
     # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
-    # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30.
+    # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30. On run P's base (a
+    # contact force model, 40 episodes) 0.1 again kept DP's success (0.82) with force 0.22 against 0.51;
+    # 0.2 and 0.3 gave 0.62 and 0.40.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
     # LeRobot does): RAG-Diff 0.79 / 0.81 / 0.79 / 0.68 / 0.51 at attn_scale 0.3 / 0.5 / 0.75 / 1 / 1.5,

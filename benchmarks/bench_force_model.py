@@ -1,0 +1,122 @@
+"""How good a checkpoint's force model g_phi is, used as value guidance uses it.
+
+At every frame t of a dataset's demonstrations, the next `horizon` demonstrated actions are scored as
+one chunk, from frame t's state (`RagDiffPolicy._force_fn`, the value functions' own call), and each
+step's prediction is compared with the force measured after it. Prints, per checkpoint: the
+correlation (all steps, and steps in contact), the mean absolute error in and out of contact, and
+the slope of the predicted force in the commanded height (N per mm, in contact): the quantity that
+decides how far a gradient step on J_force moves the tool. Optionally draws predicted against
+measured force per checkpoint.
+
+    .venv/bin/python benchmarks/bench_force_model.py --dataset_root=outputs/bench_full/ShelfCleaning/dataset \
+        --checkpoints=outputs/bench_full/ShelfCleaning/train/checkpoints/last/pretrained_model,<another> \
+        [--horizon=15] [--height_dim=2] [--plot=docs/img/force_model.png]
+
+The pairs are the checkpoint's own training data unless `--dataset_root` names another recording.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+import lerobot_policy_ragdiff  # noqa: E402,F401  (registers the policy type)
+from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy  # noqa: E402
+
+CONTACT = 0.5  # N, as the caregiving envs' CONTACT_EPS
+
+
+def load_columns(root: Path) -> dict[str, np.ndarray]:
+    data = LeRobotDataset(root.name, root=root).hf_dataset.with_format("numpy")
+    keys = [OBS_STATE, OBS_ENV_STATE, OBS_FORCE, "action", "episode_index"]
+    return {k: np.asarray(data[k], dtype=np.float64 if k != "episode_index" else np.int64) for k in keys}
+
+
+def chunk_pairs(episodes: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(frame t, frames t..t+H-1 of its chunk), clamped at each episode's last action."""
+    starts, chunks = [], []
+    for e in np.unique(episodes):
+        idx = np.flatnonzero(episodes == e)
+        last = idx[-2] if len(idx) > 1 else idx[-1]  # the last action with a force measured after it
+        for t in idx[:-1]:
+            starts.append(t)
+            chunks.append(np.minimum(t + np.arange(horizon), last))
+    return np.array(starts), np.array(chunks)
+
+
+def evaluate(policy: RagDiffPolicy, cols: dict, horizon: int, height_dim: int) -> dict:
+    if policy.force_head is None:
+        raise SystemExit("This checkpoint has no force model (trained without `observation.force`).")
+    stats = policy.stats
+    as_t = lambda k: torch.tensor(cols[k], dtype=torch.float32)  # noqa: E731
+    feats = [stats.normalize(as_t(OBS_STATE), OBS_STATE)]
+    if policy.config.env_state_feature:
+        feats.append(stats.normalize(as_t(OBS_ENV_STATE), OBS_ENV_STATE))
+    state = torch.cat(feats, dim=-1)
+    actions = as_t("action")
+    start, chunk = chunk_pairs(cols["episode_index"], horizon)
+    x = stats.normalize(actions, "action")[torch.from_numpy(chunk)].requires_grad_(True)
+    predicted = policy._force_fn(state[torch.from_numpy(start)][:, None, :])(x)
+    (grad,) = torch.autograd.grad(predicted.sum(), x)
+    mm = torch.zeros(actions.shape[-1])
+    mm[height_dim] = 1e-3
+    per_mm = (stats.normalize(actions[:1] + mm, "action") - stats.normalize(actions[:1], "action"))[0, height_dim]
+    pred = predicted.detach().numpy().ravel()
+    measured = cols[OBS_FORCE].reshape(-1)[chunk + 1].ravel()
+    slope = (grad[..., height_dim] * per_mm).numpy().ravel()
+    c = measured > CONTACT
+    return {"pred": pred, "measured": measured, "contact": c, "R": np.corrcoef(pred, measured)[0, 1],
+            "R_contact": np.corrcoef(pred[c], measured[c])[0, 1], "mae_contact": np.abs(pred - measured)[c].mean(),
+            "mae_free": np.abs(pred - measured)[~c].mean(), "mean_contact": measured[c].mean(),
+            "slope": np.median(slope[c]), "slope_p10_p90": np.percentile(slope[c], [10, 90])}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset_root", type=Path, required=True)
+    parser.add_argument("--checkpoints", required=True, help="comma-separated pretrained_model folders")
+    parser.add_argument("--horizon", type=int, default=15, help="chunk steps scored (the executed actions)")
+    parser.add_argument("--height_dim", type=int, default=2, help="action dimension of the commanded height")
+    parser.add_argument("--plot", type=Path, default=None)
+    args = parser.parse_args()
+    cols = load_columns(args.dataset_root)
+    results = []
+    for path in args.checkpoints.split(","):
+        policy = RagDiffPolicy.from_pretrained(path).eval()
+        r = evaluate(policy, cols, args.horizon, args.height_dim)
+        run = "/".join(Path(path).parts[-6:-4]) if len(Path(path).parts) >= 6 else path  # <run>/<task>
+        r["name"] = f"{policy.config.force_model}: {run}"
+        results.append(r)
+        print(f"{r['name']}: {len(r['pred'])} chunk steps; R {r['R']:.2f}, in contact {r['R_contact']:.2f}; MAE in "
+              f"contact {r['mae_contact']:.2f} N (measured mean {r['mean_contact']:.1f}), out of contact "
+              f"{r['mae_free']:.2f} N; dF/d(commanded height) in contact, median {r['slope']:.3f} N/mm "
+              f"(p10 {r['slope_p10_p90'][0]:.3f}, p90 {r['slope_p10_p90'][1]:.3f})")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(results), figsize=(4.2 * len(results), 4), squeeze=False)
+        top = max(np.percentile(r["measured"], 99.5) for r in results)
+        for ax, r in zip(axes[0], results):
+            ax.hexbin(r["measured"], r["pred"], gridsize=40, extent=(0, top, 0, top), bins="log", cmap="viridis")
+            ax.plot([0, top], [0, top], "w--", lw=1)
+            ax.set(xlabel="measured force after the step [N]", ylabel="g_phi's prediction [N]",
+                   title=f"{r['name']}\nR {r['R']:.2f} (contact {r['R_contact']:.2f}), "
+                         f"slope {r['slope']:.3f} N/mm")
+        fig.tight_layout()
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.plot, dpi=110)
+        print(f"wrote {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
