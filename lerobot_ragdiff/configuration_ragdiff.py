@@ -214,12 +214,13 @@ class RagDiffConfig(DiffusionConfig):
             measured one step after action a_t in state s_t, from (s_t, a_t), evaluated on every chunk
             step with the current state. "contact": the force with the tool at position x in the scene
             (`observation.environment_state`), learned from each observation's measured position and
-            force, and evaluated at the positions the chunk commands (the action's first
-            len(force_position_dims) dimensions). Use it where actions are position targets that the
+            force, and evaluated at the positions the chunk commands (action dimensions
+            `guidance.position_dims`, by default the first len(force_position_dims)). Use it where
+            actions are position targets that the
             tool tracks, and the force follows from where the tool is (a compliant tool pressed
             against a surface).
         force_position_dims: For force_model="contact": the `observation.state` dimensions holding the
-            tool position that action dimensions 0, 1, ... command (the caregiving TCP: [0, 1, 2]).
+            tool position that those action dimensions command, in order (the caregiving TCP: [0, 1, 2]).
         aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
@@ -309,7 +310,8 @@ class RagDiffConfig(DiffusionConfig):
                 f"in the predicted chunk). Got n_action_steps={self.n_action_steps}, "
                 f"horizon={self.horizon}, n_obs_steps={self.n_obs_steps}."
             )
-        if self.aux_lr is not None and not (isinstance(self.aux_lr, (int, float)) and 0 < self.aux_lr < float("inf")):
+        if self.aux_lr is not None and (isinstance(self.aux_lr, bool) or not (
+                isinstance(self.aux_lr, (int, float)) and 0 < self.aux_lr < float("inf"))):
             raise ValueError(f"`aux_lr` must be a positive, finite learning rate or None. Got {self.aux_lr!r}.")
         if self.force_model not in FORCE_MODELS:
             raise ValueError(f"`force_model` must be one of {FORCE_MODELS}. Got {self.force_model!r}.")

@@ -194,6 +194,12 @@ class RagDiffPolicy(PreTrainedPolicy):
             raise ValueError(
                 f"`force_position_dims` {dims} must index `observation.state` (dimension {state_dim}) and "
                 f"name at most one state dimension per action dimension (the action has {action_dim}).")
+        commanded = cfg.guidance.position_dims
+        if commanded is not None and (len(commanded) != len(dims) or max(commanded) >= action_dim):
+            raise ValueError(
+                f"`guidance.position_dims` {list(commanded)} name the action dimensions that command the "
+                f"tool position `force_position_dims` {dims}: one per state dimension, within the action's "
+                f"{action_dim}.")
         env_dim = cfg.env_state_feature.shape[0] if cfg.env_state_feature else 0
         return ContactForceModel(len(dims), env_dim, cfg.aux_hidden_dim)
 
@@ -220,11 +226,13 @@ class RagDiffPolicy(PreTrainedPolicy):
             env = state[..., n_state:] if self.config.env_state_feature else None
             current = self.stats.unnormalize(state[..., :n_state], OBS_STATE)
 
+            commanded = self._position_dims(len(dims))
+
             def normalised(x: Tensor) -> Tensor:
                 # The tool tracks its targets, so step tau's force is the force at the commanded
                 # position, written in the state's own normalisation.
                 s = current.expand(*x.shape[:-1], n_state).clone()
-                s[..., dims] = self.stats.unnormalize(x, ACTION)[..., : len(dims)]
+                s[..., dims] = self.stats.unnormalize(x, ACTION)[..., commanded]
                 return self.force_head(self.stats.normalize(s, OBS_STATE)[..., dims], env)
 
         return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)

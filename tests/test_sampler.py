@@ -286,6 +286,13 @@ def test_contact_force_model_is_read_at_the_commanded_positions():
     x = x.clone().requires_grad_(True)
     policy._force_fn(torch.zeros(1, 1, 8))(x).sum().backward()
     assert x.grad[..., 0].abs().min() > 0 and x.grad[..., 1:].abs().max() == 0
+    # With `guidance.position_dims` the commanded coordinates are those action dimensions.
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[1, 0],
+                         guidance=GuidanceConfig(position_dims=(2, 1)))
+    moved = RagDiffPolicy(config, dataset_stats=force_stats(action_lo=-2.0, action_hi=8.0))
+    moved.force_head.net = head
+    x = moved.stats.normalize(commanded, "action")
+    torch.testing.assert_close(moved._force_fn(torch.zeros(1, 1, 8))(x), torch.tensor([[1.0, 2.0]]))
 
 
 def test_aux_lr_puts_the_heads_in_their_own_param_group():
@@ -302,7 +309,7 @@ def test_aux_lr_puts_the_heads_in_their_own_param_group():
     groups = config.get_optimizer_preset().build(RagDiffPolicy(config, dataset_stats=force_stats())
                                                   .get_optim_params()).param_groups
     assert len(groups) == 1 and groups[0]["lr"] == config.optimizer_lr
-    for bad in (0.0, -1e-3, float("nan")):
+    for bad in (0.0, -1e-3, float("nan"), True):
         with pytest.raises(ValueError, match="aux_lr"):
             RagDiffConfig(device="cpu", aux_lr=bad)
 
@@ -318,6 +325,9 @@ def test_bad_force_model_config_is_a_clear_error():
     with pytest.raises(ValueError, match="must index `observation.state`"):  # the state has 2 dims
         RagDiffPolicy(make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 2]),
                       dataset_stats=force_stats())
+    with pytest.raises(ValueError, match="guidance.position_dims"):  # 3 action dims for 2 state dims
+        RagDiffPolicy(make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
+                                  guidance=GuidanceConfig(position_dims=(0, 1, 2))), dataset_stats=force_stats())
 
 
 def test_bad_guidance_config_names_the_field():
