@@ -58,7 +58,7 @@ def main() -> None:
         raise SystemExit(f"No checkpoint for {task} at {pipeline.checkpoint} (no config.json there)")
     if args.defaults:  # the checkpoint's own values of the scales the task's GUIDANCE_SCALES sets
         saved = json.loads((pipeline.checkpoint / "config.json").read_text())["guidance"]
-        overrides = {f"guidance.{name}": saved[name] for name in tasks.GUIDANCE_SCALES.get(task, {})} | overrides
+        overrides = {f"guidance.{name}": saved.get(name) for name in tasks.GUIDANCE_SCALES.get(task, {})} | overrides
     if args.protocol == "language" and task != tasks.LANGUAGE_TASK:
         raise SystemExit(f"--protocol=language is {tasks.LANGUAGE_TASK}'s only, not {task}'s")
     # The full budget's protocol (each task's own episode length), on the validation seeds.

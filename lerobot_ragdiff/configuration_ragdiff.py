@@ -19,6 +19,7 @@ OBS_TOKEN_LAYOUTS = ("per_modality", "per_step")
 # value = value guidance only (V-DP), ragdiff = I-Atten + value, ragdiff_guard = ragdiff + hard guardrail.
 SAMPLERS = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
 FORCE_MODELS = ("transition", "contact")
+VALUE_TERMS = ("force", "afford", "goal")  # the value functions of eq. 12
 ENCODERS = ("policy", "clip", "siglip")
 INDEX_KINDS = ("auto", "exact", "faiss")
 
@@ -34,6 +35,12 @@ class GuidanceConfig:
         lambda_force / lambda_afford / lambda_goal: weights of the value functions (eq. 12).
         margin: safety margin m of the afford cost (eq. 10), in action units.
         grad_clip: per-sample norm bound of grad J (normalised action units), so no scale produces NaN.
+        value_term_weights: None (default): grad J is clipped as a whole. A mapping {"force": w_F,
+            "afford": w_A, "goal": w_G} (terms not named weigh 1): each term's gradient, of lambda_i J_i,
+            is clipped to `grad_clip` on its own and weighted w_i, and the sum is clipped again. The
+            terms' gradients differ by orders of magnitude (a force violation's by tens to a hundred in
+            normalised units, a region's by far less), so under one clip the largest sets the direction
+            whatever the lambdas say; with this the weights set the terms' step lengths.
         cg_scale / cg_schedule: classifier-guidance weight (CG-DP baseline).
         sr_samples: number of chunks sampled in one batch by sample-and-rank.
         position_dims: indices of the action dimensions that are positions (the coordinates regions and
@@ -70,6 +77,7 @@ class GuidanceConfig:
     lambda_goal: float = 1.0
     margin: float = 0.0
     grad_clip: float = 1.0
+    value_term_weights: dict | None = None
     cg_scale: float = 1.0
     cg_schedule: str = "constant"
     sr_samples: int = 8
@@ -93,6 +101,11 @@ class GuidanceConfig:
                 raise ValueError(f"`guidance.{name}` must be a finite number. Got {value!r}.")
             if name != "attn_scale" and value < 0:
                 raise ValueError(f"`guidance.{name}` must be >= 0. Got {value}.")
+        for term, weight in (self.value_term_weights or {}).items():
+            if term not in VALUE_TERMS or isinstance(weight, bool) or not isinstance(weight, (int, float)) \
+                    or not 0 <= weight < float("inf"):
+                raise ValueError(f"`guidance.value_term_weights` maps terms {VALUE_TERMS} to finite weights >= 0. "
+                                 f"Got {term!r}: {weight!r}.")
         if not self.grad_clip > 0:
             raise ValueError(f"`guidance.grad_clip` must be > 0. Got {self.grad_clip}.")
         if self.sr_samples < 1:

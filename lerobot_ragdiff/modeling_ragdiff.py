@@ -25,7 +25,7 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from lerobot.utils.import_utils import require_package
 
-from .configuration_ragdiff import RagDiffConfig
+from .configuration_ragdiff import VALUE_TERMS, RagDiffConfig
 from .constraints import avoid_sdf, preference_cost
 from .heads import ConstraintClassifier, ContactForceModel, ForcePredictor
 from .memory.encoders import PolicyEncoder
@@ -325,14 +325,19 @@ class RagDiffPolicy(PreTrainedPolicy):
         dims = self.config.guidance.position_dims
         return list(dims) if dims is not None else list(range(dim))
 
-    def _cost_fn(self, preferences: list[Preference | None], state: Tensor):
-        """J(normalised clean chunk) per sample, in physical units (eq. 12), for one chunk's preferences."""
+    def _cost_fn(self, preferences: list[Preference | None], state: Tensor, only: str | None = None):
+        """J(normalised clean chunk) per sample, in physical units (eq. 12), for one chunk's preferences;
+        `only` keeps one of its terms (VALUE_TERMS), lambda_i J_i."""
         g, n_past = self.config.guidance, self.config.n_obs_steps - 1
+        lambdas = dict(zip(VALUE_TERMS, (g.lambda_force, g.lambda_afford, g.lambda_goal)))
+        if only is not None:
+            lambdas = {t: (w if t == only else 0.0) for t, w in lambdas.items()}
 
         def cost(x0: Tensor, repeats: int = 1) -> Tensor:
             actions = self.stats.unnormalize(x0, ACTION)[:, n_past:]
             forces = None
-            if self.force_head is not None and any(p is not None and p.force_threshold for p in preferences):
+            if self.force_head is not None and lambdas["force"] and \
+                    any(p is not None and p.force_threshold for p in preferences):
                 # clone(): `state` may be an inference-mode tensor (lerobot-eval).
                 forces = self._force_fn(state.clone().repeat_interleave(repeats, 0)[:, None, :])(x0[:, n_past:])
             if all(p == preferences[0] for p in preferences) and preferences[0] is not None \
@@ -340,8 +345,8 @@ class RagDiffPolicy(PreTrainedPolicy):
                 # One preference for the whole batch (the usual case): one vectorised cost.
                 pref = preferences[0]
                 dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
-                return preference_cost(pref, actions[..., self._position_dims(dim)], forces, g.lambda_force,
-                                       g.lambda_afford, g.lambda_goal, g.margin)
+                return preference_cost(pref, actions[..., self._position_dims(dim)], forces, *lambdas.values(),
+                                       g.margin)
             parts = []
             for i, pref in enumerate(preferences):
                 rows = slice(i * repeats, (i + 1) * repeats)
@@ -351,7 +356,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
                 positions = actions[rows][..., self._position_dims(dim)]
                 parts.append(preference_cost(pref, positions, None if forces is None else forces[rows],
-                                             g.lambda_force, g.lambda_afford, g.lambda_goal, g.margin))
+                                             *lambdas.values(), g.margin))
             return torch.cat(parts)
 
         return cost
@@ -457,6 +462,8 @@ class RagDiffPolicy(PreTrainedPolicy):
                 retrieval["scores"][:, 0] >= self.config.memory.ood_threshold, device=state.device)
         if any(p is not None and not p.is_empty for p in preferences):
             guidance.cost_fn = self._cost_fn(preferences, state)
+            if self.config.guidance.value_term_weights:
+                guidance.term_cost_fns = {t: self._cost_fn(preferences, state, only=t) for t in VALUE_TERMS}
             guidance.guard_fn = self._guard_fn(preferences, state)
         if "cg" in terms and self.cg_classifier is not None:
             guidance.classifier_fn = lambda x, t: self.cg_classifier(x, t, context)

@@ -42,6 +42,7 @@ class ChunkGuidance:
         observation i // R. None: no explicit preference to guide with.
     classifier_fn: c_ψ(noisy chunk, timestep) -> (B·R,) predicted violation cost (CG-DP).
     guard_fn: hard guardrail on the final normalised chunk.
+    term_cost_fns: each value function's own lambda_i J_i, like cost_fn, for `value_term_weights`.
     """
 
     prompt: Tensor | None = None
@@ -49,6 +50,7 @@ class ChunkGuidance:
     cost_fn: Callable[..., Tensor] | None = None
     classifier_fn: Callable[[Tensor, Tensor], Tensor] | None = None
     guard_fn: Callable[[Tensor], Tensor] | None = None
+    term_cost_fns: dict[str, Callable[..., Tensor]] | None = None
 
 
 def clip_per_sample(grad: Tensor, max_norm: float) -> Tensor:
@@ -179,7 +181,7 @@ class ReverseDiffusion:
                 w_value = gcfg.value_scale * schedule_weight(gcfg.value_schedule, progress, gcfg.value_window)
                 if w_value != 0.0:
                     x0 = tweedie_x0(sample, eps_base, alpha_bar)
-                    grad = input_gradient(lambda x: guidance.cost_fn(x, repeats=repeats), x0)
+                    grad = self._value_gradient(guidance, x0, repeats)
                     if grad is not None:
                         grad = clip_per_sample(grad, gcfg.grad_clip)
                         eps = eps + w_value * (alpha_bar.sqrt() / (1 - alpha_bar).sqrt()) * grad
@@ -195,6 +197,20 @@ class ReverseDiffusion:
             model_output = self._from_eps(eps.detach(), sample, alpha_bar)
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
         return sample
+
+    def _value_gradient(self, guidance: ChunkGuidance, x0: Tensor, repeats: int) -> Tensor | None:
+        """grad J at the clean-chunk estimate; with `value_term_weights`, the weighted sum of each
+        term's own clipped gradient (the caller clips the result as it clips grad J)."""
+        weights = self.guidance.value_term_weights
+        if not weights or not guidance.term_cost_fns:
+            return input_gradient(lambda x: guidance.cost_fn(x, repeats=repeats), x0)
+        total = None
+        for term, cost_fn in guidance.term_cost_fns.items():
+            grad = input_gradient(lambda x: cost_fn(x, repeats=repeats), x0)  # noqa: B023 (called at once)
+            if grad is not None:
+                grad = weights.get(term, 1.0) * clip_per_sample(grad, self.guidance.grad_clip)
+                total = grad if total is None else total + grad
+        return total
 
     @staticmethod
     def _expand(x: Tensor | None, batch: int, default: bool | None = None, device=None) -> Tensor:

@@ -25,7 +25,7 @@ from lerobot_ragdiff.constraints import (
 from lerobot_ragdiff.heads import ContactForceModel
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 from lerobot_ragdiff.preferences import Preference, Region
-from lerobot_ragdiff.sampling import ChunkGuidance, ReverseDiffusion, tweedie_x0
+from lerobot_ragdiff.sampling import ChunkGuidance, ReverseDiffusion, clip_per_sample, tweedie_x0
 from test_policy import make_batch, make_config
 
 
@@ -312,6 +312,43 @@ def test_aux_lr_puts_the_heads_in_their_own_param_group():
     for bad in (0.0, -1e-3, float("nan"), True):
         with pytest.raises(ValueError, match="aux_lr"):
             RagDiffConfig(device="cpu", aux_lr=bad)
+
+
+def test_value_term_weights_clip_each_term_on_its_own():
+    # A steep term and a gentle one: under one clip the steep one sets the direction; with per-term
+    # clipping the weights set the two step lengths.
+    model = tiny_model(value_term_weights={"force": 1 / 3})
+    x0 = torch.randn(2, model.config.horizon, 3)
+    steep = lambda x, repeats=1: 1000 * (x - 1).pow(2).sum((1, 2))  # noqa: E731
+    gentle = lambda x, repeats=1: (x + 1).pow(2).sum((1, 2))  # noqa: E731
+    total = lambda x, repeats=1: steep(x) + gentle(x)  # noqa: E731
+    sampler = ReverseDiffusion(model)
+    guidance = ChunkGuidance(cost_fn=total, term_cost_fns={"force": steep, "afford": gentle})
+    clip = lambda g: clip_per_sample(g, model.config.guidance.grad_clip)  # noqa: E731
+    expected = clip(2000 * (x0 - 1)) / 3 + clip(2 * (x0 + 1))
+    torch.testing.assert_close(sampler._value_gradient(guidance, x0, 1), expected)
+    # Without the weights (or without per-term costs) it is grad J, as before.
+    torch.testing.assert_close(sampler._value_gradient(ChunkGuidance(cost_fn=total), x0, 1),
+                               2000 * (x0 - 1) + 2 * (x0 + 1))
+    # The policy's per-term costs are lambda_i J_i: they add up to J.
+    config = make_config(input_features=FORCE_INPUTS, guidance=GuidanceConfig(lambda_afford=30.0, lambda_force=0.5))
+    policy = RagDiffPolicy(config, dataset_stats=force_stats())
+
+    class PressingHard(torch.nn.Module):  # normalised 1 + a/10: about 5 N, over the 1 N limit
+        def forward(self, state, action):
+            return 1.0 + 0.1 * action.sum(-1)
+
+    policy.force_head = PressingHard()
+    torch.manual_seed(0)
+    pref = Preference.from_dict({"force_threshold": 1.0, "goal": [1.0, 1.0, 1.0],
+                                 "regions": [{"kind": "sphere", "center": [2.5, 2.5, 2.5], "radius": 2.0}]})
+    state, chunk = torch.zeros(2, 8), torch.rand(2, config.horizon, 3) * 2 - 1
+    terms = [policy._cost_fn([pref, pref], state, only=t)(chunk) for t in ("force", "afford", "goal")]
+    assert all((t > 0).all() for t in terms)
+    torch.testing.assert_close(sum(terms), policy._cost_fn([pref, pref], state)(chunk))
+    for bad in ({"speed": 1.0}, {"force": -1.0}, {"afford": float("inf")}):
+        with pytest.raises(ValueError, match="value_term_weights"):
+            GuidanceConfig(value_term_weights=bad).validate()
 
 
 def test_bad_force_model_config_is_a_clear_error():

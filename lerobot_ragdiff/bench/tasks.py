@@ -50,7 +50,7 @@ def policy_flags(task: str) -> dict:
 # Guidance scales per task, chosen on validation episodes (env seeds 5000+, never the benchmark's; see
 # docs/benchmarks.md) and applied to every sampler mode. A task not listed keeps the checkpoint's
 # defaults (attn_scale 1, value_scale 0.3).
-GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
+GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # PushT (run O's base, 40 validation episodes; DP mean max coverage 0.23, force 0.50): RAG-Diff
     # 0.21 / 0.15 / 0.10 at attn_scale 0 / 0.3 / 1 (force 0.49 / 0.57 / 0.53); value 1 instead of the
     # default 0.3 changed nothing at attn 0 (0.21 / 0.50).
@@ -67,8 +67,11 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str]] = {
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
     # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30. On run P's base (a
     # contact force model, 40 episodes) 0.1 again kept DP's success (0.82) with force 0.22 against 0.51;
-    # 0.2 and 0.3 gave 0.62 and 0.40.
-    "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.1, "lambda_afford": 3000.0},
+    # 0.2 and 0.3 gave 0.62 and 0.40. With each term's gradient clipped on its own and the force term's
+    # step weighted 1/3 (value_term_weights), 0.3 gave 0.82 / 0.24 / afford 0.06 (DP 0.19); at a force
+    # weight of 0.1, 0.88 / 0.43 / 0.07.
+    "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
+                         "value_term_weights": {"force": 0.33}},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
     # LeRobot does): RAG-Diff 0.79 / 0.81 / 0.79 / 0.68 / 0.51 at attn_scale 0.3 / 0.5 / 0.75 / 1 / 1.5,
     # DP 0.71. Value guidance keeps the default 0.3.
