@@ -229,9 +229,8 @@ class RagDiffConfig(DiffusionConfig):
             (`observation.environment_state`), learned from each observation's measured position and
             force, and evaluated at the positions the chunk commands (action dimensions
             `guidance.position_dims`, by default the first len(force_position_dims)). Use it where
-            actions are position targets that the
-            tool tracks, and the force follows from where the tool is (a compliant tool pressed
-            against a surface).
+            actions are position targets that the tool tracks, and the force follows from where the
+            tool is (a compliant tool pressed against a surface).
         force_position_dims: For force_model="contact": the `observation.state` dimensions holding the
             tool position that those action dimensions command, in order (the caregiving TCP: [0, 1, 2]).
         aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;

@@ -6,7 +6,7 @@
   position x in scene e, evaluated at the positions the chunk commands.
 - `ConstraintClassifier` c_psi(A^k, k, C): predicts the violation cost of the clean chunk under the
   training-time constraint from the noisy chunk; its input gradient is the CG-DP baseline's guidance.
-Both see only detached tensors, so their losses cannot change the denoiser's gradients.
+All see only detached tensors, so their losses cannot change the denoiser's gradients.
 """
 
 import torch

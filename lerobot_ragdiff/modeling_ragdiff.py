@@ -225,7 +225,6 @@ class RagDiffPolicy(PreTrainedPolicy):
             dims, n_state = list(self.config.force_position_dims), self.config.robot_state_feature.shape[0]
             env = state[..., n_state:] if self.config.env_state_feature else None
             current = self.stats.unnormalize(state[..., :n_state], OBS_STATE)
-
             commanded = self._position_dims(len(dims))
 
             def normalised(x: Tensor) -> Tensor:
