@@ -61,8 +61,13 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 1 N over the limit costs 1, and at lambda_afford 1 it moved nothing; 3000 lowered the afford rate.
     # On run P's base (a contact force model; 80 episodes, DP 0.78 / force 0.34) value 0.05 gave 0.74 /
     # 0.20 and 0.1 0.64 / 0.12 (40 episodes: 0.03 0.68 / 0.24, 0.3 0.17 / 0.02): the steeper g_phi
-    # makes the same scale stronger, so 0.05, the highest success.
-    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.05, "lambda_afford": 3000.0},
+    # makes the same scale stronger. Under one clip the force term's gradient sets the step and the
+    # afford rate did not move (0.08); with each term clipped on its own (value_term_weights, 80
+    # episodes) the force term's step alone costs success: value 0.3 with force weights 0.1 / 0.2 / 0.33
+    # gave 0.79 / 0.71 / 0.65 success, force 0.26 / 0.19 / 0.14, afford 0.03 throughout; 0.5 with 0.06
+    # 0.78 / 0.27 / 0.03. So 0.3 with 0.1, the highest success.
+    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
+                      "value_term_weights": {"force": 0.1}},
     # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
     # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30. On run P's base (a
