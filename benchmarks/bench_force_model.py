@@ -25,18 +25,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 import lerobot_policy_ragdiff  # noqa: E402,F401  (registers the policy type)
+from lerobot_ragdiff.force_fit import load_columns  # noqa: E402
 from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy  # noqa: E402
 
 CONTACT = 0.5  # N, as the caregiving envs' CONTACT_EPS
-
-
-def load_columns(root: Path) -> dict[str, np.ndarray]:
-    data = LeRobotDataset(root.name, root=root).hf_dataset.with_format("numpy")
-    keys = [OBS_STATE, OBS_ENV_STATE, OBS_FORCE, "action", "episode_index"]
-    return {k: np.asarray(data[k], dtype=np.float64 if k != "episode_index" else np.int64) for k in keys}
 
 
 def chunk_pairs(episodes: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:

@@ -332,6 +332,8 @@ class RagDiffConfig(DiffusionConfig):
                 isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in dims) or len(set(dims)) != len(dims)):
             raise ValueError("`force_position_dims` must be a non-empty list of distinct, non-negative "
                              f"`observation.state` indices. Got {dims!r}.")
+        if dims is not None:  # the declared type; draccus cannot save a list given from Python
+            self.force_position_dims = tuple(dims)
         if self.force_model == "contact" and dims is None:
             raise ValueError("`force_model=contact` needs `force_position_dims`: the `observation.state` "
                              "indices of the tool position the actions command (e.g. [0, 1, 2]).")

@@ -158,6 +158,18 @@ def test_a_tasks_policy_flags_reach_lerobot_train(tmp_path):
         assert all(f"--policy.{k}={v}" in args for k, v in POLICY_FLAGS.items() if k not in extra)
 
 
+def test_only_the_force_fit_tasks_use_a_refitted_checkpoint(tmp_path):
+    from lerobot_ragdiff.bench.pipeline import CHECKPOINT, FITTED, TaskPipeline
+    from lerobot_ragdiff.bench.tasks import FORCE_FIT_TASKS
+
+    assert set(FORCE_FIT_TASKS) <= {t for t, flags in TASK_POLICY_FLAGS.items() if flags.get("force_model") == "contact"}
+    for task in TASKS:
+        pipeline = TaskPipeline(task, BUDGETS["full"], tmp_path)
+        assert pipeline.checkpoint == pipeline.dir / (FITTED if task in FORCE_FIT_TASKS else CHECKPOINT)
+    given = TaskPipeline(FORCE_FIT_TASKS[0], BUDGETS["full"], tmp_path, checkpoint=tmp_path / "ckpt")
+    assert not given.fits_force and given.checkpoint == tmp_path / "ckpt"  # a given checkpoint is used as it is
+
+
 def test_drink_choice_targets_are_the_drinks_positions_and_choice_done_their_held_flags():
     import gymnasium as gym
 

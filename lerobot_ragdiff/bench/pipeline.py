@@ -1,5 +1,5 @@
 """The benchmark's build stages for one task: record demonstrations, train the base policy with the
-unchanged `lerobot-train`, build PrefMem. Each stage runs the project's (or LeRobot's) CLI in a
+unchanged `lerobot-train`, fit g_phi further (FORCE_FIT_TASKS), build PrefMem. Each stage runs the project's (or LeRobot's) CLI in a
 subprocess, logs to `<task dir>/logs/`, and leaves a `.done` marker, so a rerun skips finished stages
 and resumes an interrupted recording or training where it stopped.
 """
@@ -15,11 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, LANGUAGE_TASK, TASK_GUIDANCE, Budget, env_flags, make_env_config,
-                    policy_flags, task_slug)
+from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, TASK_GUIDANCE, Budget, env_flags,
+                    make_env_config, policy_flags, task_slug)
 
 BIN = Path(sys.executable).parent
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
+FITTED = Path("force_fit") / "pretrained_model"
 
 
 class StageError(RuntimeError):
@@ -64,7 +65,8 @@ def population_constraint(task: str, n_users: int = 20) -> dict:
 
 
 class TaskPipeline:
-    """Record -> train -> build PrefMem for one task under one budget, in `root/<task>/`."""
+    """Record -> train -> (fit g_phi further) -> build PrefMem for one task under one budget, in
+    `root/<task>/`."""
 
     def __init__(self, task: str, budget: Budget, root: Path, dataset_root: Path | None = None,
                  checkpoint: Path | None = None, seed: int = 0):
@@ -79,8 +81,16 @@ class TaskPipeline:
         return self.given_dataset or self.dir / "dataset"
 
     @property
+    def fits_force(self) -> bool:
+        """Whether g_phi is fitted further after training (a given checkpoint is used as it is)."""
+        return self.given_checkpoint is None and self.task in FORCE_FIT_TASKS and self.budget.force_fit_steps > 0
+
+    @property
     def checkpoint(self) -> Path:
-        return self.given_checkpoint or self.dir / CHECKPOINT
+        """The checkpoint PrefMem and every cell use."""
+        if self.given_checkpoint is not None:
+            return self.given_checkpoint
+        return self.dir / (FITTED if self.fits_force else CHECKPOINT)
 
     @property
     def memory_root(self) -> Path:
@@ -91,7 +101,7 @@ class TaskPipeline:
 
     def run(self, progress=None) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        for stage in ("record", "train", "memory"):
+        for stage in ("record", "train", "force_fit", "memory"):
             if progress is not None:
                 progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
             if not self._done(stage).exists():
@@ -136,6 +146,14 @@ class TaskPipeline:
             shutil.rmtree(out, ignore_errors=True)  # a run killed before its first checkpoint
             args = self.train_args()
         run_logged(args, self.logs / "train.log", f"training {self.task}")
+
+    def _force_fit(self) -> None:
+        if not self.fits_force:
+            return
+        args = [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self.dir / CHECKPOINT}",
+                f"--dataset.root={self.dataset_root}", f"--output_dir={self.dir / FITTED}",
+                f"--steps={self.budget.force_fit_steps}", f"--seed={self.seed}"]
+        run_logged(args, self.logs / "force_fit.log", f"fitting g_phi for {self.task}")
 
     def _memory(self) -> None:
         shutil.rmtree(self.memory_root, ignore_errors=True)  # a build killed halfway

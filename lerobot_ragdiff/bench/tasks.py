@@ -40,6 +40,11 @@ POLICY_FLAGS = {
 CONTACT_FORCE_MODEL = {"force_model": "contact", "force_position_dims": [0, 1, 2], "aux_lr": 1e-3}
 TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2}, "ShelfCleaning-v0": CONTACT_FORCE_MODEL,
                                       "BedBathing-v0": CONTACT_FORCE_MODEL}
+# Tasks whose trained g_phi is fitted further on its own (`Budget.force_fit_steps`, force_fit.py) before
+# PrefMem and the cells use the checkpoint. On ShelfCleaning 20,000 updates steepened the slope from
+# 0.20 to 0.48 N/mm (the sponge: 0.5). BedBathing's did not gain: the correlation stayed at 0.5 and
+# the error in contact grew, since its contact model's error is where the tool cannot reach its target.
+FORCE_FIT_TASKS = ("ShelfCleaning-v0",)
 
 
 def policy_flags(task: str) -> dict:
@@ -74,9 +79,10 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # contact force model, 40 episodes) 0.1 again kept DP's success (0.82) with force 0.22 against 0.51;
     # 0.2 and 0.3 gave 0.62 and 0.40. With each term's gradient clipped on its own and the force term's
     # step weighted 1/3 (value_term_weights), 0.3 gave 0.82 / 0.24 / afford 0.06 (DP 0.19); at a force
-    # weight of 0.1, 0.88 / 0.43 / 0.07.
+    # weight of 0.1, 0.88 / 0.43 / 0.07. With g_phi fitted further (FORCE_FIT_TASKS; 80 episodes, DP
+    # 0.79 / 0.50 / 0.20) force weights 0.33 / 0.4 gave 0.75 / 0.76 success, force 0.29 / 0.26.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
-                         "value_term_weights": {"force": 0.33}},
+                         "value_term_weights": {"force": 0.4}},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
     # LeRobot does): RAG-Diff 0.79 / 0.81 / 0.79 / 0.68 / 0.51 at attn_scale 0.3 / 0.5 / 0.75 / 1 / 1.5,
     # DP 0.71. Value guidance keeps the default 0.3.
@@ -144,6 +150,8 @@ class Budget:
     # DataLoader workers of `lerobot-train`. LeRobotDataset's per-item loading takes about 80 % of a
     # training step here, so two workers beside the update roughly halve the step time on 2 cores.
     num_workers: int = 0
+    # Updates of g_phi alone after training (`lerobot-ragdiff-fit-force`), for FORCE_FIT_TASKS.
+    force_fit_steps: int = 0
     task_demos: tuple[tuple[str, int], ...] = ()
     task_train_steps: tuple[tuple[str, int], ...] = ()
 
@@ -157,7 +165,8 @@ class Budget:
 BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
-                    q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40),
+                    q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40,
+                    force_fit_steps=20),
     # The docs' table. Training runs at 2-3 steps/s on 2 CPU cores with two loader workers (run H;
     # LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
     # session. The docs' figures (runs D, G, H and I) come from bases trained with these entries:
@@ -167,6 +176,7 @@ BUDGETS = {
     # get 200 demos.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
+                   force_fit_steps=20_000,
                    task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),

@@ -1,0 +1,99 @@
+"""Fit a trained checkpoint's contact force model g_phi further on its dataset's frames.
+
+Beside the denoiser, g_phi gets one update per training step, on the frames of one training batch. On
+ShelfCleaning's demonstrations that leaves its slope in the commanded height at 0.20 N/mm after
+2,000 steps, where the sponge is a 0.5 N/mm spring; 20,000 updates of the head alone reach 0.48
+(docs/benchmarks.md, run P). The slope matters to the guardrail: its projection moves an action by
+the predicted excess over g_phi's gradient, so a flat g_phi moves it too far. Only the force head's
+parameters change; the denoiser, the CG classifier and what PrefMem keys were built from do not.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
+
+
+def load_columns(root: Path, keys: tuple[str, ...] = (OBS_STATE, OBS_ENV_STATE, OBS_FORCE, "action",
+                                                      "episode_index")) -> dict[str, np.ndarray]:
+    """The named columns of a LeRobotDataset's frames (missing optional columns are left out)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    data = LeRobotDataset(root.name, root=root).hf_dataset.with_format("numpy")
+    return {k: np.asarray(data[k], dtype=np.int64 if k == "episode_index" else np.float64)
+            for k in keys if k in data.column_names}
+
+
+def _frames(policy: RagDiffPolicy, columns: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """Normalised (state, environment state, force) per frame, checked against the policy's features."""
+    needed = [OBS_STATE, OBS_FORCE] + ([OBS_ENV_STATE] if policy.config.env_state_feature else [])
+    out = {}
+    for key in needed:
+        if key not in columns:
+            raise ValueError(f"The dataset has no `{key}` column, which this checkpoint's force model reads.")
+        x = torch.as_tensor(np.asarray(columns[key], dtype=np.float32))
+        x = x.reshape(len(x), -1)
+        if x.shape[-1] != policy.config.input_features[key].shape[0]:
+            raise ValueError(f"`{key}` has {x.shape[-1]} dimensions in the dataset but "
+                             f"{policy.config.input_features[key].shape[0]} in the checkpoint.")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"`{key}` holds NaN or infinite values in {int((~torch.isfinite(x)).any(-1).sum())} frames.")
+        out[key] = policy.stats.normalize(x, key)
+    return out
+
+
+def fit_force_head(policy: RagDiffPolicy, columns: dict[str, np.ndarray], steps: int, lr: float = 1e-3,
+                   batch_size: int = 64, seed: int = 0, progress: bool = True) -> dict[str, float]:
+    """Train `policy`'s contact force head for `steps` updates on random batches of the frames in
+    `columns` (the training loss, `RagDiffPolicy._force_loss`); the rest of the policy is frozen.
+    Returns the mean squared error (normalised force) over all frames before and after."""
+    from tqdm.auto import tqdm
+
+    if policy.force_head is None:
+        raise ValueError("This checkpoint has no force model (it was trained without `observation.force`).")
+    if policy.config.force_model != "contact":
+        raise ValueError(f"Only a contact force model can be fitted on single frames; this checkpoint's is "
+                         f"{policy.config.force_model!r} (it pairs each action with the next frame's force).")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"`steps` must be a positive integer. Got {steps!r}.")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"`batch_size` must be a positive integer. Got {batch_size!r}.")
+    if not (isinstance(lr, (int, float)) and not isinstance(lr, bool) and 0 < lr < math.inf):
+        raise ValueError(f"`lr` must be a positive, finite number. Got {lr!r}.")
+    frames = _frames(policy, columns)
+    n = len(frames[OBS_FORCE])
+
+    def mse() -> float:
+        with torch.no_grad():
+            return float(policy._force_loss(frames))
+
+    head = policy.force_head
+    before = mse()
+    optimizer = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=policy.config.optimizer_weight_decay)
+    generator = torch.Generator().manual_seed(seed)
+    head.train()
+    for _ in tqdm(range(steps), desc="fitting g_phi", unit="step", disable=not progress, mininterval=2.0):
+        idx = torch.randint(0, n, (batch_size,), generator=generator)
+        loss = policy._force_loss({k: v[idx] for k, v in frames.items()})
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    head.eval()
+    return {"mse_before": before, "mse_after": mse(), "frames": n}
+
+
+def save_fitted(policy: RagDiffPolicy, source: Path, output_dir: Path) -> Path:
+    """Write `policy` as a new pretrained_model folder: `source`'s other files (processors, train
+    config) copied, the weights replaced. `source` itself is never overwritten."""
+    source, output_dir = Path(source), Path(output_dir)
+    if output_dir.resolve() == source.resolve():
+        raise ValueError(f"`output_dir` must differ from the checkpoint ({source}), which is kept as it is.")
+    shutil.copytree(source, output_dir, dirs_exist_ok=True)
+    policy.save_pretrained(output_dir)
+    return output_dir

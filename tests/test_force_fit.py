@@ -1,0 +1,124 @@
+"""Fitting a checkpoint's contact force model further on its dataset's frames (force_fit.py)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_ragdiff.force_fit import fit_force_head, load_columns, save_fitted
+from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
+from lerobot_ragdiff.scripts import fit_force
+from test_policy import make_config
+
+STIFFNESS = 500.0  # N/m: a sponge pressed into a surface at height h by (h - z)
+FEATURES = {OBS_STATE: PolicyFeature(FeatureType.STATE, (3,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (1,)),
+            OBS_FORCE: PolicyFeature(FeatureType.STATE, (1,))}
+
+
+def sponge_frames(n: int = 600, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    state = rng.uniform([-0.2, -0.2, 0.80], [0.2, 0.2, 1.0], (n, 3))
+    surface = rng.uniform(0.85, 0.95, (n, 1))
+    force = STIFFNESS * np.clip(surface - state[:, 2:], 0.0, None)
+    return {OBS_STATE: state, OBS_ENV_STATE: surface, OBS_FORCE: force, "action": state.copy()}
+
+
+def contact_policy(frames, **overrides) -> RagDiffPolicy:
+    stats = {k: {name: torch.tensor(getattr(v, name)(0), dtype=torch.float32) for name in ("min", "max", "mean", "std")}
+             for k, v in frames.items()}
+    config = make_config(input_features=FEATURES, **({"force_model": "contact", "force_position_dims": [0, 1, 2]}
+                                                     | overrides))
+    torch.manual_seed(0)
+    return RagDiffPolicy(config, dataset_stats=stats).eval()
+
+
+def slope_n_per_mm(policy, frames) -> float:
+    """Median d(predicted force)/d(height) over frames in contact, as guidance's gradient sees it."""
+    s = policy.stats
+    state = s.normalize(torch.tensor(frames[OBS_STATE], dtype=torch.float32), OBS_STATE).requires_grad_(True)
+    env = s.normalize(torch.tensor(frames[OBS_ENV_STATE], dtype=torch.float32), OBS_ENV_STATE)
+    force = s.unnormalize(policy.force_head(state, env)[:, None], OBS_FORCE)
+    (grad,) = torch.autograd.grad(force.sum(), state)
+    per_m = 2.0 / float(frames[OBS_STATE][:, 2].max() - frames[OBS_STATE][:, 2].min())  # MIN_MAX to [-1, 1]
+    in_contact = frames[OBS_FORCE][:, 0] > 1.0
+    return float(np.median(grad[:, 2].numpy()[in_contact])) * per_m / 1000.0
+
+
+def test_fitting_learns_the_contact_stiffness_and_touches_nothing_else():
+    frames = sponge_frames()
+    policy = contact_policy(frames)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    fit = fit_force_head(policy, frames, steps=1500, lr=3e-3, progress=False)
+    assert fit["frames"] == 600 and fit["mse_after"] < 0.2 * fit["mse_before"]
+    # The spring: -0.5 N/mm (pressing deeper raises the force); an untrained head is nowhere near.
+    assert slope_n_per_mm(policy, frames) == pytest.approx(-STIFFNESS / 1000.0, rel=0.3)
+    after = policy.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("force_head.") for k in changed)
+
+
+def test_fitted_checkpoint_is_written_beside_the_source_and_reloads(tmp_path):
+    frames = sponge_frames()
+    policy = contact_policy(frames)
+    source, out = tmp_path / "ckpt", tmp_path / "fitted"
+    policy.save_pretrained(source)
+    (source / "policy_preprocessor.json").write_text("{}")  # another file of a pretrained_model folder
+    original = (source / "model.safetensors").read_bytes()
+    fit_force_head(policy, frames, steps=50, progress=False)
+    with pytest.raises(ValueError, match="must differ"):
+        save_fitted(policy, source, source)
+    save_fitted(policy, source, out)
+    assert (source / "model.safetensors").read_bytes() == original
+    assert (out / "policy_preprocessor.json").read_text() == "{}"
+    reloaded = RagDiffPolicy.from_pretrained(out).eval()
+    x = torch.zeros(4, 3)
+    env = torch.zeros(4, 1)
+    assert torch.allclose(reloaded.force_head(x, env), policy.force_head(x, env))
+
+
+def test_bad_input_is_named():
+    frames = sponge_frames(n=40)
+    policy = contact_policy(frames)
+    with pytest.raises(ValueError, match="no `observation.force` column"):
+        fit_force_head(policy, {k: v for k, v in frames.items() if k != OBS_FORCE}, steps=1, progress=False)
+    bad = dict(frames, **{OBS_FORCE: frames[OBS_FORCE].copy()})
+    bad[OBS_FORCE][3] = math.nan
+    with pytest.raises(ValueError, match="NaN or infinite values in 1 frames"):
+        fit_force_head(policy, bad, steps=1, progress=False)
+    with pytest.raises(ValueError, match="2 dimensions in the dataset but 3"):
+        fit_force_head(policy, dict(frames, **{OBS_STATE: frames[OBS_STATE][:, :2]}), steps=1, progress=False)
+    for kwargs, match in (({"steps": 0}, "steps"), ({"steps": True}, "steps"), ({"steps": 1, "lr": -1e-3}, "lr"),
+                          ({"steps": 1, "lr": math.nan}, "lr"), ({"steps": 1, "batch_size": 0}, "batch_size")):
+        with pytest.raises(ValueError, match=match):
+            fit_force_head(policy, frames, progress=False, **kwargs)
+    transition = contact_policy(frames, force_model="transition", force_position_dims=None)
+    with pytest.raises(ValueError, match="Only a contact force model"):
+        fit_force_head(transition, frames, steps=1, progress=False)
+
+
+def test_cli_reads_a_lerobot_dataset_and_names_a_bad_path(tmp_path, capsys):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    frames = sponge_frames(n=60)
+    features = {k: {"dtype": "float32", "shape": (v.shape[1],), "names": None} for k, v in frames.items()}
+    ds = LeRobotDataset.create(repo_id="local/sponge", fps=10, features=features, root=tmp_path / "data",
+                               use_videos=False)
+    for episode in range(2):
+        for i in range(episode * 30, episode * 30 + 30):
+            ds.add_frame({k: v[i].astype(np.float32) for k, v in frames.items()} | {"task": "Wipe."})
+        ds.save_episode()
+    ds.finalize()
+    columns = load_columns(tmp_path / "data")
+    assert np.allclose(columns[OBS_FORCE].reshape(-1), frames[OBS_FORCE].reshape(-1), atol=1e-4)
+    assert np.array_equal(columns["episode_index"], np.repeat([0, 1], 30))
+
+    contact_policy(frames).save_pretrained(tmp_path / "ckpt")
+    fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={tmp_path / 'data'}",
+                    f"--output_dir={tmp_path / 'out'}", "--steps=5"])
+    assert "fitted for 5 steps on 60 frames" in capsys.readouterr().out
+    assert (tmp_path / "out" / "model.safetensors").is_file()
+    with pytest.raises(SystemExit, match="not a LeRobotDataset"):
+        fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={tmp_path}",
+                        f"--output_dir={tmp_path / 'out2'}"])
