@@ -85,7 +85,10 @@ def main() -> None:
     for path in args.checkpoints.split(","):
         policy = RagDiffPolicy.from_pretrained(path).eval()
         r = evaluate(policy, cols, args.horizon, args.height_dim)
-        run = "/".join(Path(path).parts[-6:-4]) if len(Path(path).parts) >= 6 else path  # <run>/<task>
+        parts = Path(path).parts  # <run>/<task>/train/checkpoints/<step>/pretrained_model, or .../force_fit/...
+        stage = next((i for i in range(len(parts) - 1, 1, -1) if parts[i] in ("train", "force_fit")), None)
+        run = "/".join(parts[stage - 2:stage]) + (" (fitted)" if parts[stage] == "force_fit" else "") \
+            if stage is not None else path
         r["name"] = f"{policy.config.force_model}: {run}"
         results.append(r)
         print(f"{r['name']}: {len(r['pred'])} chunk steps; R {r['R']:.2f}, in contact {r['R_contact']:.2f}; MAE in "
