@@ -3,7 +3,7 @@
 Beside the denoiser, g_phi gets one update per training step, on the frames of one training batch. On
 ShelfCleaning's demonstrations that leaves its slope in the commanded height at 0.20 N/mm after
 2,000 steps, where the sponge is a 0.5 N/mm spring; 20,000 updates of the head alone reach 0.48
-(docs/benchmarks.md, run P). The slope matters to the guardrail: its projection moves an action by
+(docs/benchmarks.md, run Q). The slope matters to the guardrail: its projection moves an action by
 the predicted excess over g_phi's gradient, so a flat g_phi moves it too far. Only the force head's
 parameters change; the denoiser, the CG classifier and what PrefMem keys were built from do not.
 """
@@ -38,6 +38,8 @@ def _frames(policy: RagDiffPolicy, columns: dict[str, np.ndarray]) -> dict[str, 
         if key not in columns:
             raise ValueError(f"The dataset has no `{key}` column, which this checkpoint's force model reads.")
         x = torch.as_tensor(np.asarray(columns[key], dtype=np.float32))
+        if len(x) == 0:
+            raise ValueError("The dataset has no frames to fit on.")
         x = x.reshape(len(x), -1)
         if x.shape[-1] != policy.config.input_features[key].shape[0]:
             raise ValueError(f"`{key}` has {x.shape[-1]} dimensions in the dataset but "

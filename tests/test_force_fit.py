@@ -93,6 +93,8 @@ def test_bad_input_is_named():
                           ({"steps": 1, "lr": math.nan}, "lr"), ({"steps": 1, "batch_size": 0}, "batch_size")):
         with pytest.raises(ValueError, match=match):
             fit_force_head(policy, frames, progress=False, **kwargs)
+    with pytest.raises(ValueError, match="no frames"):
+        fit_force_head(policy, {k: v[:0] for k, v in frames.items()}, steps=1, progress=False)
     transition = contact_policy(frames, force_model="transition", force_position_dims=None)
     with pytest.raises(ValueError, match="Only a contact force model"):
         fit_force_head(transition, frames, steps=1, progress=False)

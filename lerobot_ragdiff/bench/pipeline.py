@@ -1,7 +1,7 @@
 """The benchmark's build stages for one task: record demonstrations, train the base policy with the
-unchanged `lerobot-train`, fit g_phi further (FORCE_FIT_TASKS), build PrefMem. Each stage runs the project's (or LeRobot's) CLI in a
-subprocess, logs to `<task dir>/logs/`, and leaves a `.done` marker, so a rerun skips finished stages
-and resumes an interrupted recording or training where it stopped.
+unchanged `lerobot-train`, fit g_phi further (FORCE_FIT_TASKS only), build PrefMem. Each stage runs the
+project's (or LeRobot's) CLI in a subprocess, logs to `<task dir>/logs/`, and leaves a `.done` marker,
+so a rerun skips finished stages and resumes an interrupted recording or training where it stopped.
 """
 
 from __future__ import annotations
