@@ -96,6 +96,8 @@ def save_fitted(policy: RagDiffPolicy, source: Path, output_dir: Path) -> Path:
     source, output_dir = Path(source), Path(output_dir)
     if output_dir.resolve() == source.resolve():
         raise ValueError(f"`output_dir` must differ from the checkpoint ({source}), which is kept as it is.")
+    if source.resolve() in output_dir.resolve().parents:
+        raise ValueError(f"`output_dir` must not lie inside the checkpoint ({source}): it would be copied into itself.")
     shutil.copytree(source, output_dir, dirs_exist_ok=True)
     policy.save_pretrained(output_dir)
     return output_dir

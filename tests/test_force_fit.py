@@ -69,6 +69,8 @@ def test_fitted_checkpoint_is_written_beside_the_source_and_reloads(tmp_path):
     fit_force_head(policy, frames, steps=50, progress=False)
     with pytest.raises(ValueError, match="must differ"):
         save_fitted(policy, source, source)
+    with pytest.raises(ValueError, match="inside the checkpoint"):
+        save_fitted(policy, source, source / "fitted")
     save_fitted(policy, source, out)
     assert (source / "model.safetensors").read_bytes() == original
     assert (out / "policy_preprocessor.json").read_text() == "{}"
