@@ -90,14 +90,20 @@ def fit_force_head(policy: RagDiffPolicy, columns: dict[str, np.ndarray], steps:
     return {"mse_before": before, "mse_after": mse(), "frames": n}
 
 
+def check_output_dir(source: Path, output_dir: Path) -> None:
+    """The fitted checkpoint goes beside `source`, never over or inside it."""
+    source, output_dir = Path(source).resolve(), Path(output_dir).resolve()
+    if output_dir == source:
+        raise ValueError(f"`output_dir` must differ from the checkpoint ({source}), which is kept as it is.")
+    if source in output_dir.parents:
+        raise ValueError(f"`output_dir` must not lie inside the checkpoint ({source}): it would be copied into itself.")
+
+
 def save_fitted(policy: RagDiffPolicy, source: Path, output_dir: Path) -> Path:
     """Write `policy` as a new pretrained_model folder: `source`'s other files (processors, train
     config) copied, the weights replaced. `source` itself is never overwritten."""
+    check_output_dir(source, output_dir)
     source, output_dir = Path(source), Path(output_dir)
-    if output_dir.resolve() == source.resolve():
-        raise ValueError(f"`output_dir` must differ from the checkpoint ({source}), which is kept as it is.")
-    if source.resolve() in output_dir.resolve().parents:
-        raise ValueError(f"`output_dir` must not lie inside the checkpoint ({source}): it would be copied into itself.")
     shutil.copytree(source, output_dir, dirs_exist_ok=True)
     policy.save_pretrained(output_dir)
     return output_dir

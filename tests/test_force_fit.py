@@ -123,6 +123,9 @@ def test_cli_reads_a_lerobot_dataset_and_names_a_bad_path(tmp_path, capsys):
                     f"--output_dir={tmp_path / 'out'}", "--steps=5"])
     assert "fitted for 5 steps on 60 frames" in capsys.readouterr().out
     assert (tmp_path / "out" / "model.safetensors").is_file()
+    with pytest.raises(SystemExit, match="must differ"):
+        fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={tmp_path / 'data'}",
+                        f"--output_dir={tmp_path / 'ckpt'}", "--steps=5"])
     with pytest.raises(SystemExit, match="not a LeRobotDataset"):
         fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={tmp_path}",
                         f"--output_dir={tmp_path / 'out2'}"])

@@ -33,7 +33,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
     import lerobot_policy_ragdiff  # noqa: F401  (registers the policy type)
-    from lerobot_ragdiff.force_fit import fit_force_head, load_columns, save_fitted
+    from lerobot_ragdiff.force_fit import check_output_dir, fit_force_head, load_columns, save_fitted
     from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 
     try:
@@ -41,6 +41,7 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError(f"{args.policy_path} is not a pretrained_model folder (no config.json).")
         if not (args.root / "meta" / "info.json").is_file():
             raise ValueError(f"{args.root} is not a LeRobotDataset (no meta/info.json).")
+        check_output_dir(args.policy_path, args.output_dir)  # before minutes of fitting, not after
         policy = RagDiffPolicy.from_pretrained(args.policy_path).eval()
         fit = fit_force_head(policy, load_columns(args.root), args.steps, args.lr, args.batch_size, args.seed)
         out = save_fitted(policy, args.policy_path, args.output_dir)
