@@ -328,14 +328,12 @@ class RagDiffPolicy(PreTrainedPolicy):
         """J(normalised clean chunk) per sample, in physical units (eq. 12), for one chunk's preferences;
         `only` keeps one of its terms (VALUE_TERMS), lambda_i J_i."""
         g, n_past = self.config.guidance, self.config.n_obs_steps - 1
-        lambdas = dict(zip(VALUE_TERMS, (g.lambda_force, g.lambda_afford, g.lambda_goal)))
-        if only is not None:
-            lambdas = {t: (w if t == only else 0.0) for t, w in lambdas.items()}
+        lambdas = {f"lambda_{t}": getattr(g, f"lambda_{t}") if only in (None, t) else 0.0 for t in VALUE_TERMS}
 
         def cost(x0: Tensor, repeats: int = 1) -> Tensor:
             actions = self.stats.unnormalize(x0, ACTION)[:, n_past:]
             forces = None
-            if self.force_head is not None and lambdas["force"] and \
+            if self.force_head is not None and lambdas["lambda_force"] and \
                     any(p is not None and p.force_threshold for p in preferences):
                 # clone(): `state` may be an inference-mode tensor (lerobot-eval).
                 forces = self._force_fn(state.clone().repeat_interleave(repeats, 0)[:, None, :])(x0[:, n_past:])
@@ -344,8 +342,8 @@ class RagDiffPolicy(PreTrainedPolicy):
                 # One preference for the whole batch (the usual case): one vectorised cost.
                 pref = preferences[0]
                 dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
-                return preference_cost(pref, actions[..., self._position_dims(dim)], forces, *lambdas.values(),
-                                       g.margin)
+                return preference_cost(pref, actions[..., self._position_dims(dim)], forces, margin=g.margin,
+                                       **lambdas)
             parts = []
             for i, pref in enumerate(preferences):
                 rows = slice(i * repeats, (i + 1) * repeats)
@@ -355,7 +353,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
                 positions = actions[rows][..., self._position_dims(dim)]
                 parts.append(preference_cost(pref, positions, None if forces is None else forces[rows],
-                                             *lambdas.values(), g.margin))
+                                             margin=g.margin, **lambdas))
             return torch.cat(parts)
 
         return cost

@@ -3,8 +3,9 @@
 For each task (constrained PushT and the five caregiving tasks): record expert demonstrations (or take
 a given dataset), train the base policy with the unchanged ``lerobot-train --policy.type=ragdiff`` (or
 take a given checkpoint; on ShelfCleaning then fit its force model further), build PrefMem, then
-evaluate every sampler mode on the same seeded episodes under the protocols Q1 (constant preferences), Q2 (changing preferences, memory kept across trials)
-and language guidance (DrinkFetching). Writes ``results.json``, ``table.md`` (laid out like Table II),
+evaluate every sampler mode on the same seeded episodes under the protocols Q1 (constant
+preferences), Q2 (changing preferences, memory kept across trials) and language guidance
+(DrinkFetching). Writes ``results.json``, ``table.md`` (laid out like Table II),
 plots and a ragdiff-vs-dp GIF per task into ``--output_dir``.
 
 Examples::
