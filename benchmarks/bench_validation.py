@@ -8,6 +8,8 @@ was chosen.
         --overrides='{"guidance.attn_scale": 0.3, "guidance.value_scale": 0.1}'
 
 `--protocol=language` (DrinkFetching) runs the language protocol on the same seeds instead of Q1.
+`--protocol=q2` runs Q2's three trials for `--episodes` users on seeds 6000+ (the benchmark's Q2 users
+are 2000+) and prints the force-violation rate after the change in trial 1 and in trials 2-3.
 `--overrides` are policy config overrides applied on top of the task's EVAL_N_ACTION_STEPS and
 GUIDANCE_SCALES (pass `--defaults` to start from the checkpoint's own scales instead). Prints one line
 per mode.
@@ -31,6 +33,7 @@ from lerobot_ragdiff.bench import protocols, tasks  # noqa: E402
 from lerobot_ragdiff.bench.pipeline import TaskPipeline  # noqa: E402
 
 VALIDATION_SEED = 5000
+Q2_VALIDATION_SEED = 6000
 
 
 def main() -> None:
@@ -42,8 +45,8 @@ def main() -> None:
                         help="a pretrained_model dir to evaluate instead of the run's last checkpoint "
                              "(e.g. an intermediate one, checkpoints/002000/pretrained_model)")
     parser.add_argument("--modes", default="dp,ragdiff")
-    parser.add_argument("--episodes", type=int, default=12)
-    parser.add_argument("--protocol", choices=("q1", "language"), default="q1")
+    parser.add_argument("--episodes", type=int, default=12, help="episodes (Q2: users, three trials each)")
+    parser.add_argument("--protocol", choices=("q1", "q2", "language"), default="q1")
     parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
     parser.add_argument("--defaults", action="store_true", help="ignore the task's GUIDANCE_SCALES")
     args = parser.parse_args()
@@ -62,13 +65,25 @@ def main() -> None:
     if args.protocol == "language" and task != tasks.LANGUAGE_TASK:
         raise SystemExit(f"--protocol=language is {tasks.LANGUAGE_TASK}'s only, not {task}'s")
     # The full budget's protocol (each task's own episode length), on the validation seeds.
-    budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes, language_episodes=args.episodes)
-    seeds = range(VALIDATION_SEED, VALIDATION_SEED + args.episodes)
+    if args.protocol == "q2" and "q2" not in protocols.protocols_for(task):
+        raise SystemExit(f"{task} has no Q2 (its users have no force limit)")
+    budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes, q2_users=args.episodes,
+                                 language_episodes=args.episodes)
+    first = Q2_VALIDATION_SEED if args.protocol == "q2" else VALIDATION_SEED
+    seeds = range(first, first + args.episodes)
     run = protocols.RUNNERS[args.protocol]
     for mode in modes:
         start = time.time()
-        episodes = run(task, mode, pipeline.checkpoint, pipeline.memory_root, budget,
-                       first_seed=VALIDATION_SEED, **overrides)
+        episodes = run(task, mode, pipeline.checkpoint, pipeline.memory_root, budget, first_seed=first, **overrides)
+        if args.protocol == "q2":
+            after = {k: float(np.mean([e["violation_after_change"] for e in episodes if e["trial"] in trials]))
+                     for k, trials in (("said", (1,)), ("unsaid", (2, 3)))}
+            print(f"{task} q2 {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
+                  f"force violation after the change: trial 1 {after['said']:.2f}  trials 2-3 {after['unsaid']:.2f}  "
+                  f"success {np.mean([e['success'] for e in episodes]):.2f}  "
+                  f"({args.episodes} users, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
+                  flush=True)
+            continue
         mean = {k: float(np.mean([e[k] for e in episodes]))
                 for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
         print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "

@@ -22,6 +22,7 @@ FORCE_MODELS = ("transition", "contact")
 VALUE_TERMS = ("force", "afford", "goal")  # the value functions of eq. 12
 ENCODERS = ("policy", "clip", "siglip")
 INDEX_KINDS = ("auto", "exact", "faiss")
+FORCE_LIMIT_RULES = ("nearest", "strictest")
 
 
 @dataclass
@@ -156,6 +157,9 @@ class MemoryConfig:
         delta: similarity threshold of the update rule: a stated preference overwrites the nearest
             entries' preference when their similarity >= delta, else a new entry is appended.
         ood_threshold: below this top similarity, I-Atten is skipped (retrieval judged out of distribution).
+        force_limit_from: which retrieved force limit guides when nothing is stated: "nearest" (the
+            nearest entry's, as the paper) or "strictest" (the lowest among the `top_n` retrieved: a
+            limit the user lowered in a nearby context is kept even where another entry is nearer).
         index: "exact" cosine search, "faiss" (HNSW), or "auto" (FAISS above `faiss_min_entries`).
         persist_updates: write preference updates back to `path` (atomically) as they happen.
     """
@@ -169,6 +173,7 @@ class MemoryConfig:
     top_n: int = 1
     delta: float = 0.9
     ood_threshold: float = 0.0
+    force_limit_from: str = "nearest"
     index: str = "auto"
     faiss_min_entries: int = 20_000
     persist_updates: bool = False
@@ -184,6 +189,8 @@ class MemoryConfig:
             raise ValueError(f"`memory.delta` is a cosine similarity in [-1, 1]. Got {self.delta}.")
         if not -1.0 <= self.ood_threshold <= 1.0:
             raise ValueError(f"`memory.ood_threshold` is a cosine similarity in [-1, 1]. Got {self.ood_threshold}.")
+        if self.force_limit_from not in FORCE_LIMIT_RULES:
+            raise ValueError(f"`memory.force_limit_from` must be one of {FORCE_LIMIT_RULES}. Got {self.force_limit_from!r}.")
         if self.index not in INDEX_KINDS:
             raise ValueError(f"`memory.index` must be one of {INDEX_KINDS}. Got {self.index!r}.")
 
@@ -233,6 +240,13 @@ class RagDiffConfig(DiffusionConfig):
             tool is (a compliant tool pressed against a surface).
         force_position_dims: For force_model="contact": the `observation.state` dimensions holding the
             tool position that those action dimensions command, in order (the caregiving TCP: [0, 1, 2]).
+        force_anchor_dims: For force_model="contact": None (default): g_phi reads the tool position and
+            the whole `observation.environment_state`. A list of environment-state indices, one point
+            (len(force_position_dims) indices) after another: g_phi reads the tool position relative to
+            each of these scene points instead (ShelfCleaning: the shelf origin, [0, 1, 2]), so a surface
+            that moves from one episode to the next is at the same input wherever it stands. On held-out
+            ShelfCleaning demonstrations g_phi's correlation in contact rose from 0.54 to 0.63, and
+            RAG-Diff's force rate on validation episodes fell from 0.50x DP's to 0.41x (run R, docs).
         aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
@@ -276,6 +290,7 @@ class RagDiffConfig(DiffusionConfig):
     force_head: bool = True
     force_model: str = "transition"
     force_position_dims: tuple[int, ...] | None = None
+    force_anchor_dims: tuple[int, ...] | None = None
     aux_hidden_dim: int = 256
     aux_loss_weight: float = 1.0
     aux_lr: float | None = None
@@ -337,6 +352,16 @@ class RagDiffConfig(DiffusionConfig):
         if self.force_model == "contact" and dims is None:
             raise ValueError("`force_model=contact` needs `force_position_dims`: the `observation.state` "
                              "indices of the tool position the actions command (e.g. [0, 1, 2]).")
+        anchors = self.force_anchor_dims
+        if anchors is not None:
+            if self.force_model != "contact":
+                raise ValueError("`force_anchor_dims` belongs to `force_model=contact`.")
+            if not isinstance(anchors, (list, tuple)) or not anchors or any(
+                    isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in anchors) \
+                    or len(anchors) % len(dims):
+                raise ValueError("`force_anchor_dims` must be non-negative `observation.environment_state` indices, "
+                                 f"{len(dims)} per scene point (as `force_position_dims`). Got {anchors!r}.")
+            self.force_anchor_dims = tuple(anchors)
         if self.sampler not in SAMPLERS:
             raise ValueError(f"`sampler` must be one of {SAMPLERS}. Got {self.sampler!r}.")
         self.guidance.validate()

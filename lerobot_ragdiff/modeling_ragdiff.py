@@ -201,14 +201,43 @@ class RagDiffPolicy(PreTrainedPolicy):
                 f"tool position `force_position_dims` {dims}: one per state dimension, within the action's "
                 f"{action_dim}.")
         env_dim = cfg.env_state_feature.shape[0] if cfg.env_state_feature else 0
+        anchors = cfg.force_anchor_dims
+        if anchors:
+            if max(anchors) >= env_dim:
+                raise ValueError(f"`force_anchor_dims` {list(anchors)} must index `observation.environment_state` "
+                                 f"(dimension {env_dim}).")
+            return ContactForceModel(len(anchors), 0, cfg.aux_hidden_dim)  # one relative position per point
         return ContactForceModel(len(dims), env_dim, cfg.aux_hidden_dim)
+
+    def _contact_inputs(self, state: Tensor, env: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """The contact model's inputs from a physical-unit robot state (its tool position possibly a
+        commanded one) and the normalised environment state: the tool position in the state's
+        normalisation and the environment state, or with `force_anchor_dims` the tool position
+        relative to each scene point, in the same units (the normalisation is affine per dimension,
+        so norm(x) - norm(a) is (x - a) scaled)."""
+        dims = list(self.config.force_position_dims)
+        position = self.stats.normalize(state, OBS_STATE)[..., dims]
+        anchors = self.config.force_anchor_dims
+        if not anchors:
+            return position, env
+        points = self.stats.unnormalize(env, OBS_ENV_STATE).expand(*state.shape[:-1], env.shape[-1])
+        relative = []
+        for start in range(0, len(anchors), len(dims)):
+            at_point = state.clone()
+            at_point[..., dims] = points[..., list(anchors[start:start + len(dims)])]
+            relative.append(position - self.stats.normalize(at_point, OBS_STATE)[..., dims])
+        return torch.cat(relative, dim=-1), None
 
     def _force_loss(self, batch: dict[str, Tensor]) -> Tensor:
         measured = batch[OBS_FORCE].detach()
         if self.config.force_model == "contact":
             # Every observation step: the force measured with the tool where it was.
             env = batch[OBS_ENV_STATE].detach() if self.config.env_state_feature else None
-            pred = self.force_head(batch[OBS_STATE][..., list(self.config.force_position_dims)].detach(), env)
+            if self.config.force_anchor_dims:
+                state = self.stats.unnormalize(batch[OBS_STATE].detach(), OBS_STATE)
+                pred = self.force_head(*self._contact_inputs(state, env))
+            else:
+                pred = self.force_head(batch[OBS_STATE][..., list(self.config.force_position_dims)].detach(), env)
             return F.mse_loss(pred, measured.reshape(pred.shape))
         # Pair (s_t, a_t) with the force measured at the next observation.
         nxt = min(1, self.config.n_obs_steps - 1)
@@ -232,7 +261,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 # position, written in the state's own normalisation.
                 s = current.expand(*x.shape[:-1], n_state).clone()
                 s[..., dims] = self.stats.unnormalize(x, ACTION)[..., commanded]
-                return self.force_head(self.stats.normalize(s, OBS_STATE)[..., dims], env)
+                return self.force_head(*self._contact_inputs(s, env))
 
         return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
 
@@ -420,8 +449,11 @@ class RagDiffPolicy(PreTrainedPolicy):
             result = memory.query_text(text_encoder.encode_texts(list(tasks)), top_n)
         else:
             result = memory.query(self._query_key(window, context), top_n)
-        return {"indices": result.indices, "scores": result.scores,
-                "preferences": [memory.preferences[int(i)] for i in result.indices[:, 0]]}
+        preferences = [memory.preferences[int(i)] for i in result.indices[:, 0]]
+        if self.config.memory.force_limit_from == "strictest":
+            preferences = [_with_strictest_limit(p, [memory.preferences[int(j)] for j in row])
+                           for p, row in zip(preferences, result.indices, strict=True)]
+        return {"indices": result.indices, "scores": result.scores, "preferences": preferences}
 
     def chunk_guidance(self, window: dict[str, Tensor], tasks: list[str] | None = None,
                        context: Tensor | None = None) -> ChunkGuidance:
@@ -591,6 +623,12 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _batch_size(self) -> int:
         return self._queues[OBS_STATE][-1].shape[0] if self._queues[OBS_STATE] else 1
+
+
+def _with_strictest_limit(nearest: Preference, retrieved: list[Preference]) -> Preference:
+    """The nearest entry's preference with the lowest force limit among the retrieved entries."""
+    limits = [p.force_threshold for p in retrieved if p.force_threshold is not None]
+    return dataclasses.replace(nearest, force_threshold=min(limits)) if limits else nearest
 
 
 class ObservationTokenizer(nn.Module):

@@ -1,6 +1,7 @@
 """The benchmark: flag validation, cells on disk, the report's arithmetic, scene-relative goals, and one
 end-to-end `lerobot-ragdiff-bench --budget=smoke` run over two tasks (Q1, Q2, language)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -11,7 +12,7 @@ from conftest import VENV_BIN, run_cli, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise, write_report
-from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, TASK_GUIDANCE,
+from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT, TASK_GUIDANCE,
                                          TASK_POLICY_FLAGS, TASKS, eval_overrides, parse_modes, parse_tasks,
                                          policy_flags)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
@@ -327,3 +328,21 @@ def test_policy_runner_checks_config_overrides():
         PolicyRunner.from_pretrained(checkpoint, env_cfg, **{"guidance.valu_scale": 0.5})
     with pytest.raises(ValueError, match="Unknown policy config override 'guidanc.value_scale'"):
         PolicyRunner.from_pretrained(checkpoint, env_cfg, **{"guidanc.value_scale": 0.5})
+
+
+def test_q2_runs_the_users_it_is_given_with_overrides():
+    """Validation (benchmarks/bench_validation.py --protocol=q2) runs Q2's trials on other users than
+    the benchmark's, with config overrides; a bad override is refused."""
+    from pathlib import Path
+
+    import lerobot_ragdiff
+    from lerobot_ragdiff.bench import protocols
+
+    assets = Path(lerobot_ragdiff.__file__).parent / "demo_assets"
+    budget = dataclasses.replace(BUDGETS["smoke"], episode_length=12)
+    episodes = protocols.run_q2(PUSHT, "ragdiff", assets / "checkpoint", assets / "prefmem", budget,
+                                first_seed=6000, **{"memory.force_limit_from": "strictest"})
+    assert [(e["seed"], e["trial"]) for e in episodes] == [(6000, 1), (6000, 2), (6000, 3)]
+    with pytest.raises(ValueError, match="memory.force_limit_fro"):
+        protocols.run_q2(PUSHT, "ragdiff", assets / "checkpoint", assets / "prefmem", budget,
+                         first_seed=6000, **{"memory.force_limit_fro": "strictest"})

@@ -28,8 +28,8 @@ def sponge_frames(n: int = 600, seed: int = 0) -> dict[str, np.ndarray]:
 def contact_policy(frames, **overrides) -> RagDiffPolicy:
     stats = {k: {name: torch.tensor(getattr(v, name)(0), dtype=torch.float32) for name in ("min", "max", "mean", "std")}
              for k, v in frames.items()}
-    config = make_config(input_features=FEATURES, **({"force_model": "contact", "force_position_dims": [0, 1, 2]}
-                                                     | overrides))
+    config = make_config(**({"input_features": FEATURES, "force_model": "contact", "force_position_dims": [0, 1, 2]}
+                            | overrides))
     torch.manual_seed(0)
     return RagDiffPolicy(config, dataset_stats=stats).eval()
 
@@ -129,3 +129,50 @@ def test_cli_reads_a_lerobot_dataset_and_names_a_bad_path(tmp_path, capsys):
     with pytest.raises(SystemExit, match="not a LeRobotDataset"):
         fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={tmp_path}",
                         f"--output_dir={tmp_path / 'out2'}"])
+
+
+def shelf_frames(n: int, low: float, high: float, seed: int) -> dict[str, np.ndarray]:
+    """Sponge frames over a surface point (x0, y0, h) per frame, the tool within 10 cm above/below."""
+    rng = np.random.default_rng(seed)
+    point = np.c_[rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(low, high, (n, 1))]
+    state = point + rng.uniform([-0.2, -0.2, -0.04], [0.2, 0.2, 0.06], (n, 3))
+    force = STIFFNESS * np.clip(point[:, 2:] - state[:, 2:], 0.0, None)
+    return {OBS_STATE: state, OBS_ENV_STATE: point, OBS_FORCE: force, "action": state.copy()}
+
+
+def test_anchored_contact_model_reads_the_tool_relative_to_the_scene():
+    features = FEATURES | {OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (3,))}
+    train, held_out = shelf_frames(800, 0.80, 0.90, 0), shelf_frames(300, 0.92, 0.98, 1)  # surfaces never seen
+    stats_frames = {k: np.concatenate([train[k], held_out[k]]) for k in train}
+    errors = {}
+    for anchors in (None, [0, 1, 2]):
+        policy = contact_policy(stats_frames, input_features=features, force_anchor_dims=anchors)
+        fit_force_head(policy, train, steps=600, lr=3e-3, progress=False)
+        # g_phi as guidance calls it: commanded positions, from the chunk's state features.
+        state = policy.stats.normalize(torch.tensor(held_out[OBS_STATE], dtype=torch.float32), OBS_STATE)
+        env = policy.stats.normalize(torch.tensor(held_out[OBS_ENV_STATE], dtype=torch.float32), OBS_ENV_STATE)
+        action = policy.stats.normalize(torch.tensor(held_out["action"], dtype=torch.float32)[:, None], "action")
+        with torch.no_grad():
+            predicted = policy._force_fn(torch.cat([state, env], -1)[:, None])(action)[:, 0].numpy()
+            errors[anchors is not None] = float(np.abs(predicted - held_out[OBS_FORCE][:, 0]).mean())
+        if anchors:  # moving the tool and the scene together leaves the force where it was
+            shift = torch.tensor([0.05, -0.03, 0.02])
+            moved = {k: torch.tensor(held_out[k], dtype=torch.float32) + shift for k in (OBS_STATE, OBS_ENV_STATE, "action")}
+            state2 = policy.stats.normalize(moved[OBS_STATE], OBS_STATE)
+            env2 = policy.stats.normalize(moved[OBS_ENV_STATE], OBS_ENV_STATE)
+            with torch.no_grad():
+                again = policy._force_fn(torch.cat([state2, env2], -1)[:, None])(
+                    policy.stats.normalize(moved["action"][:, None], "action"))[:, 0].numpy()
+            np.testing.assert_allclose(again, predicted, atol=1e-3)
+    assert errors[True] < 0.5 * errors[False], errors
+
+
+def test_anchor_dims_are_checked():
+    features = FEATURES | {OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (3,))}
+    frames = shelf_frames(10, 0.8, 0.9, 0)
+    with pytest.raises(ValueError, match="3 per scene point"):
+        contact_policy(frames, input_features=features, force_anchor_dims=[0, 1])
+    with pytest.raises(ValueError, match="must index `observation.environment_state`"):
+        contact_policy(frames, input_features=features, force_anchor_dims=[1, 2, 3])
+    with pytest.raises(ValueError, match="belongs to `force_model=contact`"):
+        make_config(input_features=features, force_anchor_dims=[0, 1, 2])

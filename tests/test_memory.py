@@ -15,6 +15,7 @@ import torch
 
 from conftest import tiny_env_state_policy
 
+from lerobot_ragdiff.configuration_ragdiff import MemoryConfig
 from lerobot_ragdiff.memory.index import ExactIndex, FaissIndex
 from lerobot_ragdiff.memory.store import PrefMemError, PrefMem
 from lerobot_ragdiff.preferences import Preference, Region
@@ -263,6 +264,25 @@ def test_stated_preference_goes_through_the_delta_rule_and_is_recalled(policy_an
         assert policy.last_retrieval["preferences"][0].force_threshold == 3.0
 
 
+def test_strictest_rule_recalls_the_lowest_retrieved_force_limit(policy_and_memory):
+    policy, memory, ds = policy_and_memory
+    fresh = PrefMem.load(memory.root)
+    policy.attach_memory(fresh)
+    window = {k: v.unsqueeze(1).repeat(1, policy.config.n_obs_steps, 1) for k, v in normalized(policy, obs(ds, 20)).items()}
+    with configured(policy, **{"memory.top_n": 3}):
+        nearest = policy.retrieve(window)
+        second = int(nearest["indices"][0, 1])  # not the nearest entry: the nearest rule ignores it
+        fresh.preferences[second] = Preference(force_threshold=1.5)
+        assert policy.retrieve(window)["preferences"][0] == fresh.preferences[int(nearest["indices"][0, 0])]
+        with configured(policy, **{"memory.force_limit_from": "strictest"}):
+            recalled = policy.retrieve(window)["preferences"][0]
+        assert recalled.force_threshold == 1.5
+        assert recalled.regions == fresh.preferences[int(nearest["indices"][0, 0])].regions  # the rest: nearest's
+    policy.attach_memory(memory)
+    with pytest.raises(ValueError, match="force_limit_from"):
+        MemoryConfig(force_limit_from="lowest").validate()
+
+
 def test_remembering_a_statement_leaves_the_episodes_sampling_noise_alone(policy_and_memory):
     # I-Atten at attn_scale 0 is DP: with the noise stream untouched by the memory write, an episode
     # with a statement samples exactly the actions of one without.
@@ -309,3 +329,18 @@ def test_index_is_chosen_by_size_and_grows_incrementally():
     record = big.update(new, Preference(force_threshold=1.0), delta=0.99, window={"action": np.zeros((8, 2))})
     assert record["action"] == "append" and len(big) == 301
     assert big.query(new, top_n=1).indices[0, 0] == 300  # the appended entry is searchable at once
+
+
+def test_inspect_separates_in_episode_from_other_episode_neighbours():
+    from lerobot_ragdiff.scripts.memory import nearest_similarities, summary
+
+    rng = np.random.default_rng(3)
+    memory = random_memory(n=60, dim=16)
+    centres = rng.normal(size=(6, 16))  # entries of one episode lie near its centre: a cluster
+    keys = centres[np.arange(60) // 10] + 0.1 * rng.normal(size=(60, 16))
+    memory.embeddings = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    near = nearest_similarities(memory)
+    assert len(near["in_episode"]) == len(near["other_episode"]) == 60
+    assert near["in_episode"].min() > near["other_episode"].max()  # the gap where delta goes
+    report = summary(memory)
+    assert report["nearest_in_episode_similarity_quantiles"][0.05] > report["nearest_other_episode_similarity_quantiles"][0.95]

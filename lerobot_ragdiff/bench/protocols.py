@@ -140,13 +140,16 @@ def q2_env_configs(task: str, budget: Budget, seed: int) -> tuple[object, object
     return make(True), make(False), step, old, new
 
 
-def run_q2(task, mode, checkpoint, memory_root, budget, progress=None) -> list[dict]:
+def run_q2(task, mode, checkpoint, memory_root, budget, progress=None, first_seed: int = Q2_SEED,
+           **overrides) -> list[dict]:
+    """Three trials per user (seeds `first_seed` on), each user with a fresh copy of the built memory
+    kept across their trials. `first_seed` / `overrides`: as for `run_q1`."""
     episodes = []
     for u in range(budget.q2_users):
-        seed = Q2_SEED + u
+        seed = first_seed + u
         stated_cfg, silent_cfg, step, old, new = q2_env_configs(task, budget, seed)
         # top_n=5: a statement overwrites the 5 nearest entries (those above delta) at every chunk.
-        runner = make_runner(task, checkpoint, stated_cfg, mode, memory_root, **{"memory.top_n": 5})
+        runner = make_runner(task, checkpoint, stated_cfg, mode, memory_root, **({"memory.top_n": 5} | overrides))
         for trial in range(1, TRIALS + 1):
             env = make_env(stated_cfg if trial == 1 else silent_cfg)
             result = run_episode(runner, env, seed, noise_seed=seed * 10 + trial)

@@ -37,8 +37,15 @@ POLICY_FLAGS = {
 # learning rate: on ShelfCleaning's demonstrations its slope in the commanded height is 0.20 N/mm
 # where the transition model's was 0.033 (the sponge: 0.5), and RAG-Diff's force rate on validation
 # episodes fell from 0.78x DP's to 0.43x at DP's success (run P, docs).
+# ShelfCleaning's g_phi reads the tool relative to the shelf origin (environment-state dims 0-2): the
+# shelf stands elsewhere in every episode, and on held-out demonstrations an MLP on the raw position
+# and scene erred by 8.7 N in contact (R 0.27) where one on the relative position erred by 4.6 N
+# (R 0.39). On 80 validation episodes RAG-Diff's force rate went from 0.50x DP's to 0.41x, and on the
+# benchmark's to 0.33x (run R, docs). BedBathing's relative to the shoulder, elbow and wrist did not
+# gain offline (R 0.74 against 0.77), so it keeps the raw position and scene.
 CONTACT_FORCE_MODEL = {"force_model": "contact", "force_position_dims": [0, 1, 2], "aux_lr": 1e-3}
-TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2}, "ShelfCleaning-v0": CONTACT_FORCE_MODEL,
+TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2},
+                                      "ShelfCleaning-v0": CONTACT_FORCE_MODEL | {"force_anchor_dims": [0, 1, 2]},
                                       "BedBathing-v0": CONTACT_FORCE_MODEL}
 # Tasks whose trained g_phi is fitted further on its own (`Budget.force_fit_steps`, force_fit.py) before
 # PrefMem and the cells use the checkpoint. On ShelfCleaning 20,000 updates steepened the slope from
@@ -80,7 +87,9 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 0.2 and 0.3 gave 0.62 and 0.40. With each term's gradient clipped on its own and the force term's
     # step weighted 1/3 (value_term_weights), 0.3 gave 0.82 / 0.24 / afford 0.06 (DP 0.19); at a force
     # weight of 0.1, 0.88 / 0.43 / 0.07. With g_phi fitted further (FORCE_FIT_TASKS; 80 episodes, DP
-    # 0.79 / 0.50 / 0.20) force weights 0.33 / 0.4 gave 0.75 / 0.76 success, force 0.29 / 0.26.
+    # 0.79 / 0.50 / 0.20) force weights 0.33 / 0.4 gave 0.75 / 0.76 success, force 0.29 / 0.26. With
+    # g_phi anchored to the shelf (run R; DP 0.78 / 0.46 / 0.19) 0.25 / 0.4 / 0.6 gave 0.70 / 0.75 /
+    # 0.72 success, force 0.28 / 0.19 / 0.16: 0.4 kept.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
                          "value_term_weights": {"force": 0.4}},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as

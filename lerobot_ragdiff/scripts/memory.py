@@ -76,8 +76,7 @@ def summary(memory) -> dict:
         kinds.update(r.kind for r in pref.regions)
         if pref.force_threshold is not None:
             thresholds.append(pref.force_threshold)
-    sample = memory.embeddings[np.random.default_rng(0).choice(len(memory), min(len(memory), 256), replace=False)]
-    nearest = memory.query(sample, top_n=min(2, len(memory))).scores[:, -1]
+    nearest = nearest_similarities(memory)
     return {
         "entries": len(memory), "dim": memory.dim, "index": memory.index_kind,
         "encoder": memory.manifest.get("encoder"), "dataset": memory.manifest.get("dataset_repo_id"),
@@ -87,10 +86,28 @@ def summary(memory) -> dict:
         "force_threshold_range": [min(thresholds), max(thresholds)] if thresholds else None,
         "region_kinds": dict(kinds),
         "instructions": sorted({e.get("instruction") for e in memory.entries if e.get("instruction")})[:10],
-        # Similarity of entries to their nearest other entry: choose memory.delta in the gap.
-        "nearest_neighbour_similarity_quantiles": {
-            q: round(float(np.quantile(nearest, q)), 4) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
+        # Similarity of entries to their nearest other entry of the same demonstration (in-cluster) and
+        # of another one (out-of-cluster): choose memory.delta in the gap, as the paper does.
+        **{f"nearest_{name}_similarity_quantiles": {
+            q: round(float(np.quantile(values, q)), 4) for q in (0.05, 0.25, 0.5, 0.75, 0.95)}
+           for name, values in nearest.items() if len(values)},
     }
+
+
+def nearest_similarities(memory, sample: int = 256) -> dict[str, np.ndarray]:
+    """For up to `sample` entries: the similarity to their nearest other entry of the same episode and
+    of another episode (entries appended at run time count as one episode of their own)."""
+    rows = np.random.default_rng(0).choice(len(memory), min(len(memory), sample), replace=False)
+    episodes = np.array([e.get("episode_index", -1) for e in memory.entries])
+    best = {"in_episode": np.full(len(rows), -np.inf), "other_episode": np.full(len(rows), -np.inf)}
+    for start in range(0, len(memory), 65_536):  # blocks of entries: bounded memory for large banks
+        cols = np.arange(start, min(start + 65_536, len(memory)))
+        scores = memory.embeddings[rows] @ memory.embeddings[cols].T
+        scores[rows[:, None] == cols[None]] = -np.inf  # not itself
+        same = episodes[rows][:, None] == episodes[cols][None]
+        for name, mask in (("in_episode", same), ("other_episode", ~same)):
+            best[name] = np.maximum(best[name], np.where(mask, scores, -np.inf).max(1))
+    return {name: values[np.isfinite(values)] for name, values in best.items()}
 
 
 def main(argv: list[str] | None = None) -> None:
