@@ -38,9 +38,9 @@ POLICY_FLAGS = {
 # where the transition model's was 0.033 (the sponge: 0.5), and RAG-Diff's force rate on validation
 # episodes fell from 0.78x DP's to 0.43x at DP's success (run P, docs).
 # ShelfCleaning's g_phi reads the tool relative to the shelf origin (environment-state dims 0-2): the
-# shelf stands elsewhere in every episode, and on held-out demonstrations an MLP on the raw position
-# and scene erred by 8.7 N in contact (R 0.27) where one on the relative position erred by 4.6 N
-# (R 0.39). On 80 validation episodes RAG-Diff's force rate went from 0.50x DP's to 0.41x, and on the
+# shelf stands elsewhere in every episode, and on held-out demonstrations (an offline probe on measured
+# positions) an MLP on the raw position and scene erred by 8.7 N in contact (R 0.27) where one on the
+# relative position erred by 4.6 N (R 0.39). On 80 validation episodes RAG-Diff's force rate went from 0.50x DP's to 0.41x, and on the
 # benchmark's to 0.33x (run R, docs). BedBathing's relative to the shoulder, elbow and wrist did not
 # gain offline (R 0.74 against 0.77), so it keeps the raw position and scene.
 CONTACT_FORCE_MODEL = {"force_model": "contact", "force_position_dims": [0, 1, 2], "aux_lr": 1e-3}
