@@ -2,6 +2,7 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -37,15 +38,19 @@ TINY_POLICY_FLAGS = [
 def run_cli(args: list[str], cwd: Path, timeout: int = 600,
             extra_env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled", **(extra_env or {}))
-    try:
-        proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired as err:
-        # Say where it hung: the tail of what the command printed before it was killed.
-        def tail(out: bytes | str | None) -> str:
-            return (out.decode(errors="replace") if isinstance(out, bytes) else out or "")[-6000:]
-
-        raise AssertionError(f"{' '.join(args)} timed out after {timeout} s\n--- stdout ---\n{tail(err.stdout)}"
-                             f"\n--- stderr ---\n{tail(err.stderr)}") from None
+    # A session of its own, so a timeout kills the command's children too (torchrun's ranks would
+    # otherwise outlive their killed launcher).
+    with subprocess.Popen(args, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          start_new_session=True) as popen:
+        try:
+            stdout, stderr = popen.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(popen.pid, signal.SIGKILL)
+            stdout, stderr = popen.communicate()
+            # Say where it hung: the tail of what the command printed before it was killed.
+            raise AssertionError(f"{' '.join(args)} timed out after {timeout} s\n--- stdout ---\n{stdout[-6000:]}"
+                                 f"\n--- stderr ---\n{stderr[-6000:]}") from None
+    proc = subprocess.CompletedProcess(args, popen.returncode, stdout, stderr)
     if proc.returncode != 0:
         raise AssertionError(
             f"{' '.join(args)} exited {proc.returncode}\n--- stdout ---\n{proc.stdout[-4000:]}"

@@ -113,3 +113,22 @@ def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, p
     for mode in modes:
         info = json.loads((tmp_path / f"eval_{mode}" / "eval_info.json").read_text())
         assert info["overall"]["n_episodes"] == 1, mode
+
+
+def test_a_timed_out_command_takes_its_children_with_it(tmp_path):
+    """run_cli kills the whole process group on a timeout: torchrun's ranks must not outlive it."""
+    import time
+
+    pid_file = tmp_path / "child.pid"
+    with pytest.raises(AssertionError, match="timed out after 2 s"):
+        run_cli(["bash", "-c", f"sleep 60 & echo $! > {pid_file}; wait"], cwd=tmp_path, timeout=2)
+    child = int(pid_file.read_text())
+    deadline = time.time() + 5
+    while time.time() < deadline:
+        try:  # gone, or a zombie waiting for its new parent to reap it
+            if open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()[0] == "Z":
+                return
+        except FileNotFoundError:
+            return
+        time.sleep(0.1)
+    pytest.fail(f"the command's child {child} outlived the timeout")
