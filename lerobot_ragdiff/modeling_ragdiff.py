@@ -210,20 +210,20 @@ class RagDiffPolicy(PreTrainedPolicy):
         return ContactForceModel(len(dims), env_dim, cfg.aux_hidden_dim)
 
     def _contact_inputs(self, state: Tensor, env: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        """The contact model's inputs from a physical-unit robot state (its tool position possibly a
-        commanded one) and the normalised environment state: the tool position in the state's
-        normalisation and the environment state, or with `force_anchor_dims` the tool position
-        relative to each scene point, in the same units (the normalisation is affine per dimension,
-        so norm(x) - norm(a) is (x - a) scaled)."""
+        """The contact model's inputs from the normalised robot state (its tool position possibly a
+        commanded one) and environment state: the tool position and the environment state, or with
+        `force_anchor_dims` the tool position relative to each scene point, in the state's
+        normalisation (it is affine per dimension, so norm(x) - norm(a) is (x - a) scaled)."""
         dims = list(self.config.force_position_dims)
-        position = self.stats.normalize(state, OBS_STATE)[..., dims]
+        position = state[..., dims]
         anchors = self.config.force_anchor_dims
         if not anchors:
             return position, env
         points = self.stats.unnormalize(env, OBS_ENV_STATE).expand(*state.shape[:-1], env.shape[-1])
         relative = []
         for start in range(0, len(anchors), len(dims)):
-            at_point = state.clone()
+            # A state holding the point where the tool position goes; its other dimensions are unread.
+            at_point = torch.zeros_like(state)
             at_point[..., dims] = points[..., list(anchors[start:start + len(dims)])]
             relative.append(position - self.stats.normalize(at_point, OBS_STATE)[..., dims])
         return torch.cat(relative, dim=-1), None
@@ -233,11 +233,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         if self.config.force_model == "contact":
             # Every observation step: the force measured with the tool where it was.
             env = batch[OBS_ENV_STATE].detach() if self.config.env_state_feature else None
-            if self.config.force_anchor_dims:
-                state = self.stats.unnormalize(batch[OBS_STATE].detach(), OBS_STATE)
-                pred = self.force_head(*self._contact_inputs(state, env))
-            else:
-                pred = self.force_head(batch[OBS_STATE][..., list(self.config.force_position_dims)].detach(), env)
+            pred = self.force_head(*self._contact_inputs(batch[OBS_STATE].detach(), env))
             return F.mse_loss(pred, measured.reshape(pred.shape))
         # Pair (s_t, a_t) with the force measured at the next observation.
         nxt = min(1, self.config.n_obs_steps - 1)
@@ -261,7 +257,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 # position, written in the state's own normalisation.
                 s = current.expand(*x.shape[:-1], n_state).clone()
                 s[..., dims] = self.stats.unnormalize(x, ACTION)[..., commanded]
-                return self.force_head(*self._contact_inputs(s, env))
+                return self.force_head(*self._contact_inputs(self.stats.normalize(s, OBS_STATE), env))
 
         return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
 

@@ -12,9 +12,9 @@ from conftest import VENV_BIN, run_cli, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise, write_report
-from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT, TASK_GUIDANCE,
-                                         TASK_POLICY_FLAGS, TASKS, eval_overrides, parse_modes, parse_tasks,
-                                         policy_flags)
+from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT,
+                                         TASK_GUIDANCE, TASK_POLICY_FLAGS, TASKS, eval_overrides, parse_modes,
+                                         parse_tasks, policy_flags)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
 from lerobot_ragdiff.evaluation import EpisodeResult
 from lerobot_ragdiff.preference_codecs import decode_caregiving

@@ -40,9 +40,10 @@ POLICY_FLAGS = {
 # ShelfCleaning's g_phi reads the tool relative to the shelf origin (environment-state dims 0-2): the
 # shelf stands elsewhere in every episode, and on held-out demonstrations (an offline probe on measured
 # positions) an MLP on the raw position and scene erred by 8.7 N in contact (R 0.27) where one on the
-# relative position erred by 4.6 N (R 0.39). On 80 validation episodes RAG-Diff's force rate went from 0.50x DP's to 0.41x, and on the
-# benchmark's to 0.33x (run R, docs). BedBathing's relative to the shoulder, elbow and wrist did not
-# gain offline (R 0.74 against 0.77), so it keeps the raw position and scene.
+# relative position erred by 4.6 N (R 0.39). On 80 validation episodes RAG-Diff's force rate went
+# from 0.50x DP's to 0.41x, and on the benchmark's to 0.33x (run R, docs). BedBathing's relative to
+# the shoulder, elbow and wrist did not gain offline (R 0.74 against 0.77), so it keeps the raw
+# position and scene.
 CONTACT_FORCE_MODEL = {"force_model": "contact", "force_position_dims": [0, 1, 2], "aux_lr": 1e-3}
 TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2},
                                       "ShelfCleaning-v0": CONTACT_FORCE_MODEL | {"force_anchor_dims": [0, 1, 2]},
