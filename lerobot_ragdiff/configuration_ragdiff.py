@@ -65,6 +65,12 @@ class GuidanceConfig:
             limit and regions but drops its goal, since a goal says where to reach, not where to stay
             (DrinkFetching: {"0": 6, "1": 7}, the held flags; a goal at the drink would hold it down).
             A chunk guided to such a goal is replanned at the step the flag is set.
+        replan_on_force: False (default): a chunk's actions run open-loop. True: in the value-guided
+            modes a chunk is replanned at the step the measured `observation.force` exceeds the force
+            limit that guided it, rather than pressing on with actions planned before the excess.
+            g_phi's error bounds how well a plan keeps the limit (docs/benchmarks.md, run R); this
+            acts on what is measured. On BedBathing's validation episodes RAG-Diff's force rate fell
+            from 0.27 to 0.22 at the same success (run S, docs).
     """
 
     attn_scale: float = 1.0
@@ -90,6 +96,7 @@ class GuidanceConfig:
     preference: dict | None = None
     choice_targets: dict | None = None
     choice_done: dict | None = None
+    replan_on_force: bool = False
 
     def validate(self) -> None:
         for name in ("attn_schedule", "value_schedule", "cg_schedule"):
@@ -132,6 +139,8 @@ class GuidanceConfig:
                                  f"environment-state index. Got {choice!r}: {dim!r}.")
         if self.choice_done:
             self.choice_done = {str(k): v for k, v in self.choice_done.items()}
+        if not isinstance(self.replan_on_force, bool):
+            raise ValueError(f"`guidance.replan_on_force` must be true or false. Got {self.replan_on_force!r}.")
         from .preferences import Preference
 
         for name in ("train_constraint", "preference"):

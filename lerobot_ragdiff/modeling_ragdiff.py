@@ -7,6 +7,7 @@ on the denoising step and its keys/values are computed once per action chunk (`m
 """
 
 import dataclasses
+import math
 from collections import deque
 
 import einops
@@ -100,6 +101,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             self._queues[OBS_ENV_STATE] = deque(maxlen=self.config.n_obs_steps)
         self._stated: dict[int, Preference] = {}
         self._goals_until_done: list[tuple[int, int]] = []  # (sample, choice_done dim) the chunk guides to
+        self._guiding_force_limits: list[tuple[int, float]] = []  # (sample, limit) the chunk was guided by
         self._last_chunk: Tensor | None = None
         self.last_retrieval: dict | None = None
 
@@ -156,6 +158,8 @@ class RagDiffPolicy(PreTrainedPolicy):
                 self._queues[ACTION].clear()  # a new statement: replan now, do not finish the old chunk
         if self._queues[ACTION] and self._guided_goal_reached(batch):
             self._queues[ACTION].clear()  # e.g. the drink is held: its goal would pull the rest of the chunk back
+        if self._queues[ACTION] and self._guiding_force_limit_exceeded(batch):
+            self._queues[ACTION].clear()  # the plan did not keep the limit: plan again from here
         if len(self._queues[ACTION]) == 0:
             if self._stated and self.config.sampler != "dp":
                 self.remember_stated()
@@ -474,6 +478,10 @@ class RagDiffPolicy(PreTrainedPolicy):
                 preferences[i] = stated if preferences[i] is None else preferences[i].merged_with(stated)
         preferences = self._without_reached_goals(preferences, window)
         self._goals_until_done = self._goals_with_done_flag(preferences) if terms & {"value", "sr"} else []
+        self._guiding_force_limits = [
+            (i, p.force_threshold) for i, p in enumerate(preferences)
+            if p is not None and math.isfinite(p.force_threshold)
+        ] if "value" in terms and self.config.guidance.replan_on_force else []
         state = self._state_features(window)
         guidance = ChunkGuidance()
         if "attn" in terms:
@@ -548,6 +556,15 @@ class RagDiffPolicy(PreTrainedPolicy):
             return False
         env_state = self._current_env_state(batch)
         return any(self._flag_set(env_state, i, dim) for i, dim in self._goals_until_done if i < env_state.shape[0])
+
+    def _guiding_force_limit_exceeded(self, batch: dict[str, Tensor]) -> bool:
+        """Whether a sample's measured force is over the limit that guided its current chunk
+        (`guidance.replan_on_force`)."""
+        if not self._guiding_force_limits or OBS_FORCE not in batch:
+            return False
+        force = batch[OBS_FORCE]
+        force = self.stats.unnormalize(force[:, -1] if force.ndim == 3 else force, OBS_FORCE).reshape(len(force), -1)
+        return any(float(force[i].max()) > limit for i, limit in self._guiding_force_limits if i < len(force))
 
     @staticmethod
     def _flag_set(env_state: Tensor, sample: int, dim: int) -> bool:

@@ -419,3 +419,30 @@ def test_compiled_denoiser_matches_eager():
         out = compiled.denoiser(x, t, compiled.denoiser.memory_kv(context))
     torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
     assert set(compiled.state_dict()) == set(eager.state_dict())  # checkpoints are unchanged
+
+
+@pytest.mark.parametrize("sampler, replan_on_force, replans", [
+    ("value", True, True), ("value", False, False), ("dp", True, False)])
+def test_replan_on_force_replans_when_the_measured_force_exceeds_the_guiding_limit(sampler, replan_on_force, replans):
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1], sampler=sampler,
+                         guidance=GuidanceConfig(replan_on_force=replan_on_force, preference={"force_threshold": 3.0}))
+    policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()  # force stats: MIN_MAX over [0, 5]
+    policy.reset()
+
+    def obs(newtons: float) -> dict:
+        return {"observation.state": torch.zeros(1, 2), "observation.environment_state": torch.zeros(1, 6),
+                "observation.force": torch.tensor([[newtons / 5 * 2 - 1]])}
+
+    with torch.no_grad():
+        policy.select_action(obs(1.0))
+        left = len(policy._queues["action"])
+        assert left == config.n_action_steps - 1
+        policy.select_action(obs(2.9))  # under the limit: the chunk goes on
+        assert len(policy._queues["action"]) == left - 1
+        policy.select_action(obs(3.5))  # over it: a fresh chunk, one action taken from it
+        assert len(policy._queues["action"]) == (config.n_action_steps - 1 if replans else left - 2)
+
+
+def test_replan_on_force_is_checked():
+    with pytest.raises(ValueError, match="replan_on_force"):
+        GuidanceConfig(replan_on_force="yes").validate()

@@ -78,9 +78,13 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # afford rate did not move (0.08); with each term clipped on its own (value_term_weights, 80
     # episodes) the force term's step alone costs success: value 0.3 with force weights 0.1 / 0.2 / 0.33
     # gave 0.79 / 0.71 / 0.65 success, force 0.26 / 0.19 / 0.14, afford 0.03 throughout; 0.5 with 0.06
-    # 0.78 / 0.27 / 0.03. So 0.3 with 0.1, the highest success.
+    # 0.78 / 0.27 / 0.03. So 0.3 with 0.1, the highest success. On run R's base (DP 0.76 / 0.34 / 0.09)
+    # replanning when the measured force passes the limit (replan_on_force) moved RAG-Diff from 0.71 /
+    # 0.27 / 0.03 to 0.72 / 0.22 / 0.03 and the guardrail from 0.69 / 0.18 to 0.70 / 0.14; value 0.2 and
+    # force weight 0.05 with it gave 0.72 / 0.25 and 0.70 / 0.27. On 36 validation users (Q2, trials
+    # 2-3) RAG-Diff's rate went from 0.56 to 0.52 (DP and CG-DP 0.60).
     "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
-                      "value_term_weights": {"force": 0.1}},
+                      "value_term_weights": {"force": 0.1}, "replan_on_force": True},
     # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
     # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30. On run P's base (a
@@ -90,7 +94,8 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # weight of 0.1, 0.88 / 0.43 / 0.07. With g_phi fitted further (FORCE_FIT_TASKS; 80 episodes, DP
     # 0.79 / 0.50 / 0.20) force weights 0.33 / 0.4 gave 0.75 / 0.76 success, force 0.29 / 0.26. With
     # g_phi anchored to the shelf (run R; DP 0.78 / 0.46 / 0.19) 0.25 / 0.4 / 0.6 gave 0.70 / 0.75 /
-    # 0.72 success, force 0.28 / 0.19 / 0.16: 0.4 kept.
+    # 0.72 success, force 0.28 / 0.19 / 0.16: 0.4 kept. Replanning at a measured excess (replan_on_force)
+    # cost success here (0.66 / 0.20 against 0.75 / 0.19), so it stays off.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
                          "value_term_weights": {"force": 0.4}},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
