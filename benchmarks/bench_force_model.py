@@ -50,10 +50,8 @@ def evaluate(policy: RagDiffPolicy, cols: dict, horizon: int, height_dim: int) -
         raise SystemExit("This checkpoint has no force model (trained without `observation.force`).")
     stats = policy.stats
     as_t = lambda k: torch.tensor(cols[k], dtype=torch.float32)  # noqa: E731
-    feats = [stats.normalize(as_t(OBS_STATE), OBS_STATE)]
-    if policy.config.env_state_feature:
-        feats.append(stats.normalize(as_t(OBS_ENV_STATE), OBS_ENV_STATE))
-    state = torch.cat(feats, dim=-1)
+    keys = (OBS_STATE, OBS_ENV_STATE) if policy.config.env_state_feature else (OBS_STATE,)
+    state = policy._state_features({k: stats.normalize(as_t(k), k)[:, None] for k in keys})  # one step per frame
     actions = as_t("action")
     start, chunk = chunk_pairs(cols["episode_index"], horizon)
     x = stats.normalize(actions, "action")[torch.from_numpy(chunk)].requires_grad_(True)

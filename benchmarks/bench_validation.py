@@ -72,26 +72,23 @@ def main() -> None:
     first = Q2_VALIDATION_SEED if args.protocol == "q2" else VALIDATION_SEED
     seeds = range(first, first + args.episodes)
     run = protocols.RUNNERS[args.protocol]
+    unit = "users" if args.protocol == "q2" else "episodes"
     for mode in modes:
         start = time.time()
         episodes = run(task, mode, pipeline.checkpoint, pipeline.memory_root, budget, first_seed=first, **overrides)
         if args.protocol == "q2":
             after = {k: float(np.mean([e["violation_after_change"] for e in episodes if e["trial"] in trials]))
                      for k, trials in (("said", (1,)), ("unsaid", (2, 3)))}
-            print(f"{task} q2 {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
-                  f"force violation after the change: trial 1 {after['said']:.2f}  trials 2-3 {after['unsaid']:.2f}  "
-                  f"success {np.mean([e['success'] for e in episodes]):.2f}  "
-                  f"({args.episodes} users, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
-                  flush=True)
-            continue
-        mean = {k: float(np.mean([e[k] for e in episodes]))
-                for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
+            figures = (f"force violation after the change: trial 1 {after['said']:.2f}  trials 2-3 "
+                       f"{after['unsaid']:.2f}  success {np.mean([e['success'] for e in episodes]):.2f}")
+        else:
+            mean = {k: float(np.mean([e[k] for e in episodes]))
+                    for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
+            figures = (f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
+                       f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}")
         print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
-              f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
-              f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}  "
-              f"({args.episodes} episodes, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
+              f"{figures}  ({args.episodes} {unit}, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
               flush=True)
-
 
 if __name__ == "__main__":
     main()
