@@ -90,5 +90,6 @@ def main() -> None:
               f"{figures}  ({args.episodes} {unit}, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
               flush=True)
 
+
 if __name__ == "__main__":
     main()
