@@ -508,7 +508,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         targets = self.config.guidance.choice_targets
         if not targets or OBS_ENV_STATE not in window:
             return preferences
-        env_state = self._current_env_state(window)
+        env_state = self._current(window, OBS_ENV_STATE)
         out = []
         for i, pref in enumerate(preferences):
             dims = targets.get(str(pref.choice)) if pref is not None and pref.choice is not None else None
@@ -528,7 +528,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         goal: it said where to reach, and pulling back to it would keep the arm from going on (lifting)."""
         if not self.config.guidance.choice_done or OBS_ENV_STATE not in window:
             return preferences
-        env_state = self._current_env_state(window)
+        env_state = self._current(window, OBS_ENV_STATE)
         out = []
         for i, pref in enumerate(preferences):
             dim = self._choice_done_dim(pref)
@@ -554,7 +554,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         """Whether a goal the current chunk was guided to is now reached (its choice_done flag is set)."""
         if not self._goals_until_done or OBS_ENV_STATE not in batch:
             return False
-        env_state = self._current_env_state(batch)
+        env_state = self._current(batch, OBS_ENV_STATE)
         return any(self._flag_set(env_state, i, dim) for i, dim in self._goals_until_done if i < env_state.shape[0])
 
     def _guiding_force_limit_exceeded(self, batch: dict[str, Tensor]) -> bool:
@@ -562,8 +562,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         (`guidance.replan_on_force`)."""
         if not self._guiding_force_limits or OBS_FORCE not in batch:
             return False
-        force = batch[OBS_FORCE]
-        force = self.stats.unnormalize(force[:, -1] if force.ndim == 3 else force, OBS_FORCE).reshape(len(force), -1)
+        force = self._current(batch, OBS_FORCE)
         return any(float(force[i].max()) > limit for i, limit in self._guiding_force_limits if i < len(force))
 
     @staticmethod
@@ -571,11 +570,10 @@ class RagDiffPolicy(PreTrainedPolicy):
         """A `choice_done` flag of the physical environment state counts as set from 0.5 up."""
         return float(env_state[sample, dim]) >= 0.5
 
-    def _current_env_state(self, obs: dict[str, Tensor]) -> Tensor:
-        """The latest observation.environment_state of a window (B, T, D) or a step (B, D), in physical
-        units (B, D)."""
-        env_state = obs[OBS_ENV_STATE]
-        return self.stats.unnormalize(env_state[:, -1] if env_state.ndim == 3 else env_state, OBS_ENV_STATE)
+    def _current(self, obs: dict[str, Tensor], key: str) -> Tensor:
+        """The latest `key` of a window (B, T, D) or a step (B, D), in physical units (B, D)."""
+        value = obs[key]
+        return self.stats.unnormalize(value[:, -1] if value.ndim == 3 else value, key)
 
     # --- run-time preferences ------------------------------------------------------------------------------
     def _observe_stated(self, vectors: Tensor) -> bool:
