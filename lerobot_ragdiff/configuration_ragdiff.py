@@ -71,6 +71,11 @@ class GuidanceConfig:
             g_phi's error bounds how well a plan keeps the limit (docs/benchmarks.md, run R); this
             acts on what is measured. On BedBathing's validation episodes RAG-Diff's force rate fell
             from 0.27 to 0.22 at the same success (run S, docs).
+        guard_each_step: False (default): the guardrail projects the sampled chunk under g_phi's force
+            limit. True: it projects each action as it is executed instead, under the step force model
+            h_phi (`step_force_model`) given the current observation, the measured tool position
+            included; the avoid-region projection stays on the chunk. Needs a checkpoint with h_phi
+            (`lerobot-ragdiff-fit-force --rollouts`).
     """
 
     attn_scale: float = 1.0
@@ -97,6 +102,7 @@ class GuidanceConfig:
     choice_targets: dict | None = None
     choice_done: dict | None = None
     replan_on_force: bool = False
+    guard_each_step: bool = False
 
     def validate(self) -> None:
         for name in ("attn_schedule", "value_schedule", "cg_schedule"):
@@ -139,8 +145,9 @@ class GuidanceConfig:
                                  f"environment-state index. Got {choice!r}: {dim!r}.")
         if self.choice_done:
             self.choice_done = {str(k): v for k, v in self.choice_done.items()}
-        if not isinstance(self.replan_on_force, bool):
-            raise ValueError(f"`guidance.replan_on_force` must be true or false. Got {self.replan_on_force!r}.")
+        for name in ("replan_on_force", "guard_each_step"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"`guidance.{name}` must be true or false. Got {getattr(self, name)!r}.")
         from .preferences import Preference
 
         for name in ("train_constraint", "preference"):
@@ -256,6 +263,13 @@ class RagDiffConfig(DiffusionConfig):
             that moves from one episode to the next is at the same input wherever it stands. On held-out
             ShelfCleaning demonstrations g_phi's correlation in contact rose from 0.54 to 0.63, and
             RAG-Diff's force rate on validation episodes fell from 0.50x DP's to 0.41x (run R, docs).
+        step_force_model: Also keep a step force model h_phi(s_t, a_t) -> f_{t+1} for the per-step
+            guardrail (`guidance.guard_each_step`), reading the commanded tool offset a_t - x_t
+            (`force_position_dims`) as an input of its own. `lerobot-ragdiff-fit-force --rollouts=N`
+            adds it to a trained checkpoint, fitted on N rollouts of the policy itself: fitted on
+            demonstrations it learns the expert's force regulation, and on BedBathing it predicted the
+            policy's executed actions with R 0.05 in contact, against 0.74 fitted on rollouts (docs).
+            True at training time fits it beside the denoiser on the demonstrations.
         aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
@@ -298,6 +312,7 @@ class RagDiffConfig(DiffusionConfig):
     # Auxiliary heads, trained on detached inputs so they cannot change the denoiser.
     force_head: bool = True
     force_model: str = "transition"
+    step_force_model: bool = False
     force_position_dims: tuple[int, ...] | None = None
     force_anchor_dims: tuple[int, ...] | None = None
     aux_hidden_dim: int = 256
@@ -374,6 +389,11 @@ class RagDiffConfig(DiffusionConfig):
         if self.sampler not in SAMPLERS:
             raise ValueError(f"`sampler` must be one of {SAMPLERS}. Got {self.sampler!r}.")
         self.guidance.validate()
+        if not isinstance(self.step_force_model, bool):
+            raise ValueError(f"`step_force_model` must be true or false. Got {self.step_force_model!r}.")
+        if self.step_force_model and dims is None:
+            raise ValueError("`step_force_model` needs `force_position_dims`: the `observation.state` indices of "
+                             "the tool position the actions command, from which it reads the commanded offset.")
         self.memory.validate()
         if self.num_inference_steps is not None and not (
             0 < self.num_inference_steps <= self.num_train_timesteps

@@ -1,4 +1,5 @@
-"""Fit a trained checkpoint's contact force model g_phi further on its dataset's frames.
+"""Fit a trained checkpoint's force models further: the contact model g_phi on its dataset's frames,
+or the step force model h_phi on rollouts of the policy itself.
 
 Beside the denoiser, g_phi gets one update per training step, on the frames of one training batch. On
 ShelfCleaning's demonstrations that leaves its slope in the commanded height at 0.20 N/mm after
@@ -6,6 +7,11 @@ ShelfCleaning's demonstrations that leaves its slope in the commanded height at 
 (docs/benchmarks.md, run Q). The slope matters to the guardrail: its projection moves an action by
 the predicted excess over g_phi's gradient, so a flat g_phi moves it too far. Only the force head's
 parameters change; the denoiser, the CG classifier and what PrefMem keys were built from do not.
+
+h_phi (`step_force_model`, the per-step guardrail's model) is fitted on (s_t, a_t, f_{t+1}) triples of
+the policy's own episodes, its executed commands jittered so that the force's response to the command
+is in the data: on BedBathing's demonstrations the commanded offset it reads carries the expert's force
+regulation, and a model fitted there predicted the policy's executed actions with R 0.05 in contact.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lerobot.utils.constants import ACTION
 
 from .modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
 
@@ -62,12 +69,7 @@ def fit_force_head(policy: RagDiffPolicy, columns: dict[str, np.ndarray], steps:
     if policy.config.force_model != "contact":
         raise ValueError(f"Only a contact force model can be fitted on single frames; this checkpoint's is "
                          f"{policy.config.force_model!r} (it pairs each action with the next frame's force).")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"`steps` must be a positive integer. Got {steps!r}.")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"`batch_size` must be a positive integer. Got {batch_size!r}.")
-    if not (isinstance(lr, (int, float)) and not isinstance(lr, bool) and 0 < lr < math.inf):
-        raise ValueError(f"`lr` must be a positive, finite number. Got {lr!r}.")
+    _check_fit_args(steps, batch_size, lr)
     frames = _frames(policy, columns)
     n = len(frames[OBS_FORCE])
 
@@ -88,6 +90,95 @@ def fit_force_head(policy: RagDiffPolicy, columns: dict[str, np.ndarray], steps:
         optimizer.step()
     head.eval()
     return {"mse_before": before, "mse_after": mse(), "frames": n}
+
+
+def collect_step_pairs(runner, env, seeds, noise_std: float, seed: int = 0, progress: bool = True) -> dict:
+    """Roll the policy of `runner` (an evaluation.PolicyRunner) out in `env` on `seeds`, adding
+    N(0, `noise_std`) to the position dimensions of every executed action, and return per step the
+    (physical) `observation.state`, `observation.environment_state`, executed action and the force
+    measured after it."""
+    from tqdm.auto import tqdm
+
+    if not (isinstance(noise_std, (int, float)) and not isinstance(noise_std, bool) and 0 <= noise_std < math.inf):
+        raise ValueError(f"`noise_std` must be a finite number >= 0. Got {noise_std!r}.")
+    policy = runner.policy
+    if policy.config.force_position_dims is None:
+        raise ValueError("Collecting step pairs needs `force_position_dims` (the tool position the actions command).")
+    commanded = policy._position_dims(len(policy.config.force_position_dims))
+    rng = np.random.default_rng(seed)
+    rows = {OBS_STATE: [], OBS_ENV_STATE: [], "action": [], OBS_FORCE: []}
+    for episode_seed in tqdm(list(seeds), desc="rollouts for h_phi", unit="episode", disable=not progress):
+        obs, _ = env.reset(seed=int(episode_seed))
+        policy.reset()
+        torch.manual_seed(int(episode_seed))
+        task = getattr(env.unwrapped, "task_description", "") or ""
+        done = False
+        while not done:
+            action = np.array(runner.act(obs, task), dtype=np.float64)
+            action[commanded] += rng.normal(0.0, noise_std, len(commanded))
+            rows[OBS_STATE].append(np.asarray(obs["agent_pos"], dtype=np.float64))
+            rows[OBS_ENV_STATE].append(np.asarray(obs.get("environment_state", np.zeros(0)), dtype=np.float64))
+            rows["action"].append(action)
+            obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
+            rows[OBS_FORCE].append(np.asarray(obs["force"], dtype=np.float64).reshape(-1))
+            done = terminated or truncated
+    return {k: np.stack(v) for k, v in rows.items()}
+
+
+def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], steps: int, lr: float = 1e-3,
+                        batch_size: int = 64, seed: int = 0, progress: bool = True) -> dict[str, float]:
+    """Add the step force model h_phi to `policy` (a fresh one, `step_force_model=true`) and train it
+    for `steps` updates on `pairs` (collect_step_pairs: each row's force is the one after its action).
+    Returns the mean squared error (normalised force) before and after, and the number of pairs."""
+    from tqdm.auto import tqdm
+
+    _check_fit_args(steps, batch_size, lr)
+    if policy.config.force_position_dims is None:
+        raise ValueError("h_phi reads the commanded tool offset: the checkpoint needs `force_position_dims`.")
+    if OBS_FORCE not in policy.config.input_features:
+        raise ValueError("This checkpoint has no `observation.force` feature to fit h_phi on.")
+    frames = _frames(policy, pairs)
+    action = torch.as_tensor(np.asarray(pairs["action"], dtype=np.float32))
+    if action.ndim != 2 or action.shape[-1] != policy.config.action_feature.shape[0] or len(action) != len(frames[OBS_FORCE]):
+        raise ValueError(f"`action` must be one action of {policy.config.action_feature.shape[0]} dimensions per pair; "
+                         f"got shape {tuple(action.shape)} for {len(frames[OBS_FORCE])} pairs.")
+    if not torch.isfinite(action).all():
+        raise ValueError("`action` holds NaN or infinite values.")
+    state = torch.cat([frames[OBS_STATE]] + ([frames[OBS_ENV_STATE]] if OBS_ENV_STATE in frames else []), dim=-1)
+    inputs = (state, policy.stats.normalize(action, ACTION))
+    target = frames[OBS_FORCE].reshape(-1)
+    policy.config.step_force_model = True
+    policy.step_force_head = policy._make_step_force_head()
+    head = policy.step_force_head
+
+    def loss_of(idx=None) -> torch.Tensor:
+        s, a = (inputs[0], inputs[1]) if idx is None else (inputs[0][idx], inputs[1][idx])
+        pred = head(*policy._step_force_inputs(s, a))
+        return torch.nn.functional.mse_loss(pred, target if idx is None else target[idx])
+
+    with torch.no_grad():
+        before = float(loss_of())
+    optimizer = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=policy.config.optimizer_weight_decay)
+    generator = torch.Generator().manual_seed(seed)
+    head.train()
+    for _ in tqdm(range(steps), desc="fitting h_phi", unit="step", disable=not progress, mininterval=2.0):
+        loss = loss_of(torch.randint(0, len(target), (batch_size,), generator=generator))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    head.eval()
+    with torch.no_grad():
+        after = float(loss_of())
+    return {"mse_before": before, "mse_after": after, "frames": len(target)}
+
+
+def _check_fit_args(steps, batch_size, lr) -> None:
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"`steps` must be a positive integer. Got {steps!r}.")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"`batch_size` must be a positive integer. Got {batch_size!r}.")
+    if not (isinstance(lr, (int, float)) and not isinstance(lr, bool) and 0 < lr < math.inf):
+        raise ValueError(f"`lr` must be a positive, finite number. Got {lr!r}.")
 
 
 def check_output_dir(source: Path, output_dir: Path) -> None:

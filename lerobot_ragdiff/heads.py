@@ -4,6 +4,8 @@
   a transition model: the force one step after action a is issued in state s.
 - `ContactForceModel` g_phi(x, e) -> f: the same role as a contact model: the force with the tool at
   position x in scene e, evaluated at the positions the chunk commands.
+- `StepForceModel` h_phi(s, a) -> f: the force one step after the tool is commanded to a from s, for
+  the per-step guardrail (`guidance.guard_each_step`), fitted on the policy's own rollouts.
 - `ConstraintClassifier` c_psi(A^k, k, C): predicts the violation cost of the clean chunk under the
   training-time constraint from the noisy chunk; its input gradient is the CG-DP baseline's guidance.
 All see only detached tensors, so their losses cannot change the denoiser's gradients.
@@ -56,6 +58,28 @@ class ContactForceModel(nn.Module):
             return self.net(position).squeeze(-1)
         env = env.expand(*position.shape[:-1], env.shape[-1])
         return self.net(torch.cat([position, env], dim=-1)).squeeze(-1)
+
+
+class StepForceModel(nn.Module):
+    """MLP on (state features, action, commanded tool offset) -> normalised force one step later.
+
+    The offset is the commanded tool position minus the measured one, in units of `OFFSET_SCALE`: a
+    position-controlled arm presses with a force that follows it, and its millimetres are all but
+    lost in positions normalised over a workspace of metres. On demonstrations the offset also
+    carries the expert's own force regulation, so the model is fitted on the policy's rollouts
+    (force_fit.collect_step_pairs), where it predicts the policy's executed actions.
+    """
+
+    OFFSET_SCALE = 0.01  # m
+
+    def __init__(self, state_dim: int, action_dim: int, offset_dim: int, hidden: int):
+        super().__init__()
+        self.net = _mlp(state_dim + action_dim + offset_dim, hidden, 1)
+
+    def forward(self, state: Tensor, action: Tensor, offset: Tensor) -> Tensor:
+        """state (..., S), action (..., A), offset (..., P) in metres -> force (...)."""
+        state = state.expand(*action.shape[:-1], state.shape[-1])
+        return self.net(torch.cat([state, action, offset / self.OFFSET_SCALE], dim=-1)).squeeze(-1)
 
 
 class ConstraintClassifier(nn.Module):

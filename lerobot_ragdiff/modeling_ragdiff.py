@@ -28,7 +28,7 @@ from lerobot.utils.import_utils import require_package
 
 from .configuration_ragdiff import VALUE_TERMS, RagDiffConfig
 from .constraints import avoid_sdf, preference_cost
-from .heads import ConstraintClassifier, ContactForceModel, ForcePredictor
+from .heads import ConstraintClassifier, ContactForceModel, ForcePredictor, StepForceModel
 from .memory.encoders import PolicyEncoder
 from .normalization import PolicyStatistics
 from .preference_codecs import decode_batch
@@ -72,6 +72,11 @@ class RagDiffPolicy(PreTrainedPolicy):
         self.force_head = None
         if config.force_head and force_ft is not None:
             self.force_head = self._make_force_head()
+        self.step_force_head = None
+        if config.step_force_model:
+            if force_ft is None:
+                raise ValueError("`step_force_model` needs `observation.force` among the input features.")
+            self.step_force_head = self._make_step_force_head()
         self.cg_classifier = None
         if config.guidance.train_constraint is not None:
             self.cg_classifier = ConstraintClassifier(config.horizon, config.action_feature.shape[0],
@@ -83,7 +88,8 @@ class RagDiffPolicy(PreTrainedPolicy):
     # --- LeRobot policy interface ----------------------------------------------------------------------
     def get_optim_params(self) -> dict:
         params = [p for p in self.parameters() if p.requires_grad]
-        heads = {id(p) for head in (self.force_head, self.cg_classifier) if head is not None for p in head.parameters()}
+        heads = {id(p) for head in (self.force_head, self.step_force_head, self.cg_classifier) if head is not None
+                 for p in head.parameters()}
         if self.config.aux_lr is None or not heads:
             return params
         return [{"params": [p for p in params if id(p) not in heads]},
@@ -102,6 +108,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         self._stated: dict[int, Preference] = {}
         self._goals_until_done: list[tuple[int, int]] = []  # (sample, choice_done dim) the chunk guides to
         self._guiding_force_limits: list[tuple[int, float]] = []  # (sample, limit) the chunk was guided by
+        self._step_guard_limits: list[tuple[int, float]] = []  # (sample, limit) each executed action keeps
         self._last_chunk: Tensor | None = None
         self.last_retrieval: dict | None = None
 
@@ -165,7 +172,10 @@ class RagDiffPolicy(PreTrainedPolicy):
                 self.remember_stated()
             actions = self.predict_action_chunk(batch, noise=noise)
             self._queues[ACTION].extend(actions.transpose(0, 1))
-        return self._queues[ACTION].popleft()
+        action = self._queues[ACTION].popleft()
+        if self._step_guard_limits:
+            action = self._step_guard(action, self._state_features(self._queued_window()))
+        return action
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Training loss: the diffusion loss plus the auxiliary heads' losses (on detached inputs)."""
@@ -181,6 +191,10 @@ class RagDiffPolicy(PreTrainedPolicy):
             force_loss = self._force_loss(batch)
             total = total + self.config.aux_loss_weight * force_loss
             info["force_loss"] = force_loss.item()
+        if self.step_force_head is not None and OBS_FORCE in batch:
+            step_loss = self._step_force_loss(batch)
+            total = total + self.config.aux_loss_weight * step_loss
+            info["step_force_loss"] = step_loss.item()
         if self.cg_classifier is not None:
             cg_loss = self._classifier_loss(batch, context.detach())
             total = total + self.config.aux_loss_weight * cg_loss
@@ -193,6 +207,25 @@ class RagDiffPolicy(PreTrainedPolicy):
         action_dim = cfg.action_feature.shape[0]
         if cfg.force_model == "transition":
             return ForcePredictor(self._state_feature_dim(), action_dim, cfg.aux_hidden_dim)
+        dims = self._check_tool_dims()
+        env_dim = cfg.env_state_feature.shape[0] if cfg.env_state_feature else 0
+        anchors = cfg.force_anchor_dims
+        if anchors:
+            if max(anchors) >= env_dim:
+                raise ValueError(f"`force_anchor_dims` {list(anchors)} must index `observation.environment_state` "
+                                 f"(dimension {env_dim}).")
+            return ContactForceModel(len(anchors), 0, cfg.aux_hidden_dim)  # one relative position per point
+        return ContactForceModel(len(dims), env_dim, cfg.aux_hidden_dim)
+
+    def _make_step_force_head(self) -> StepForceModel:
+        dims = self._check_tool_dims()
+        return StepForceModel(self._state_feature_dim(), self.config.action_feature.shape[0], len(dims),
+                              self.config.aux_hidden_dim)
+
+    def _check_tool_dims(self) -> list[int]:
+        """`force_position_dims`, checked against the state and the action dimensions commanding them."""
+        cfg = self.config
+        action_dim = cfg.action_feature.shape[0]
         dims, state_dim = list(cfg.force_position_dims), cfg.robot_state_feature.shape[0]
         if max(dims) >= state_dim or len(dims) > action_dim:
             raise ValueError(
@@ -204,14 +237,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 f"`guidance.position_dims` {list(commanded)} name the action dimensions that command the "
                 f"tool position `force_position_dims` {dims}: one per state dimension, within the action's "
                 f"{action_dim}.")
-        env_dim = cfg.env_state_feature.shape[0] if cfg.env_state_feature else 0
-        anchors = cfg.force_anchor_dims
-        if anchors:
-            if max(anchors) >= env_dim:
-                raise ValueError(f"`force_anchor_dims` {list(anchors)} must index `observation.environment_state` "
-                                 f"(dimension {env_dim}).")
-            return ContactForceModel(len(anchors), 0, cfg.aux_hidden_dim)  # one relative position per point
-        return ContactForceModel(len(dims), env_dim, cfg.aux_hidden_dim)
+        return dims
 
     def _contact_inputs(self, state: Tensor, env: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """The contact model's inputs from the normalised robot state (its tool position possibly a
@@ -243,6 +269,47 @@ class RagDiffPolicy(PreTrainedPolicy):
         nxt = min(1, self.config.n_obs_steps - 1)
         pred = self.force_head(self._state_features(batch, step=0).detach(), batch[ACTION][:, 0].detach())
         return F.mse_loss(pred, measured[:, nxt].reshape(pred.shape))
+
+    def _step_force_inputs(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """h_phi's inputs from normalised state features (..., F) and actions (..., A): those two and the
+        commanded tool offset in metres (the commanded minus the measured tool position)."""
+        dims, n_state = list(self.config.force_position_dims), self.config.robot_state_feature.shape[0]
+        measured = self.stats.unnormalize(state[..., :n_state], OBS_STATE)[..., dims]
+        commanded = self.stats.unnormalize(action, ACTION)[..., self._position_dims(len(dims))]
+        return state, action, commanded - measured
+
+    def _step_force_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """h_phi on (s_t, a_t) pairs against the force measured at the next observation."""
+        nxt = min(1, self.config.n_obs_steps - 1)
+        inputs = self._step_force_inputs(self._state_features(batch, step=0).detach(), batch[ACTION][:, 0].detach())
+        pred = self.step_force_head(*inputs)
+        return F.mse_loss(pred, batch[OBS_FORCE][:, nxt].detach().reshape(pred.shape))
+
+    def _step_guard(self, action: Tensor, state: Tensor) -> Tensor:
+        """The per-step guardrail (`guidance.guard_each_step`): each sample's normalised action (B, A)
+        projected under its limit by h_phi, given the current normalised state features (B, F)."""
+        out = action.clone()
+        for i, limit in self._step_guard_limits:
+            if i < len(action):
+                s = state[i : i + 1]
+                force = lambda a, s=s: self.stats.unnormalize(  # noqa: E731
+                    self.step_force_head(*self._step_force_inputs(s, a)).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+                out[i : i + 1] = self._project_under_limit(force, action[i : i + 1], limit)
+        return out
+
+    def _project_under_limit(self, force, a_norm: Tensor, limit: float) -> Tensor:
+        """Newton steps on a force model until it predicts `limit` or less, each at most
+        `guard_max_step` long (the model is learned: where it is flat a full step leaves the data)."""
+        g = self.config.guidance
+        for _ in range(g.guard_iters):
+            excess = torch.clamp(force(a_norm) - limit, min=0.0)
+            if not (excess > 0).any():
+                break
+            grad = input_gradient(force, a_norm)
+            step = excess[..., None] * grad / grad.pow(2).sum(-1, keepdim=True).clamp_min(1e-12)
+            length = step.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            a_norm = a_norm - step * (g.guard_max_step / length).clamp(max=1.0)
+        return a_norm
 
     def _force_fn(self, state: Tensor):
         """g_phi as the value functions use it: normalised chunk (B, T, A) -> predicted force in
@@ -398,16 +465,10 @@ class RagDiffPolicy(PreTrainedPolicy):
             out = []
             for i, pref in enumerate(preferences):
                 a_norm = chunk[i : i + 1].clone()
-                if pref is not None and pref.force_threshold and self.force_head is not None:
+                if pref is not None and pref.force_threshold and self.force_head is not None \
+                        and not g.guard_each_step:  # with it the force projection is per executed step
                     force = self._force_fn(state[i : i + 1, None, :].clone())
-                    for _ in range(g.guard_iters):
-                        excess = torch.clamp(force(a_norm) - pref.force_threshold, min=0.0)
-                        if not (excess > 0).any():
-                            break
-                        grad = input_gradient(force, a_norm)
-                        step = excess[..., None] * grad / grad.pow(2).sum(-1, keepdim=True).clamp_min(1e-12)
-                        length = step.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-                        a_norm = a_norm - step * (g.guard_max_step / length).clamp(max=1.0)
+                    a_norm = self._project_under_limit(force, a_norm, pref.force_threshold)
                 actions = self.stats.unnormalize(a_norm, ACTION)
                 if pref is not None and pref.regions:
                     dims = self._position_dims(pref.regions[0].dim)
@@ -482,6 +543,14 @@ class RagDiffPolicy(PreTrainedPolicy):
             (i, p.force_threshold) for i, p in enumerate(preferences)
             if p is not None and math.isfinite(p.force_threshold)
         ] if "value" in terms and self.config.guidance.replan_on_force else []
+        each_step = "guard" in terms and self.config.guidance.guard_each_step
+        if each_step and self.step_force_head is None:
+            raise ValueError("`guidance.guard_each_step` needs a step force model h_phi, which this checkpoint "
+                             "lacks; add one with `lerobot-ragdiff-fit-force --rollouts=N`.")
+        self._step_guard_limits = [
+            (i, p.force_threshold) for i, p in enumerate(preferences)
+            if p is not None and math.isfinite(p.force_threshold) and p.force_threshold > 0
+        ] if each_step else []
         state = self._state_features(window)
         guidance = ChunkGuidance()
         if "attn" in terms:

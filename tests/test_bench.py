@@ -160,15 +160,22 @@ def test_a_tasks_policy_flags_reach_lerobot_train(tmp_path):
 
 
 def test_only_the_force_fit_tasks_use_a_refitted_checkpoint(tmp_path):
-    from lerobot_ragdiff.bench.pipeline import CHECKPOINT, FITTED, TaskPipeline
-    from lerobot_ragdiff.bench.tasks import FORCE_FIT_TASKS
+    from lerobot_ragdiff.bench.pipeline import CHECKPOINT, FITTED, STEP_FITTED, TaskPipeline
+    from lerobot_ragdiff.bench.tasks import FORCE_FIT_TASKS, STEP_FIT_TASKS
 
     assert set(FORCE_FIT_TASKS) <= {t for t, flags in TASK_POLICY_FLAGS.items() if flags.get("force_model") == "contact"}
+    assert not set(FORCE_FIT_TASKS) & set(STEP_FIT_TASKS)  # each fit reads the trained checkpoint
+    # h_phi reads the commanded tool offset, and the per-step guardrail needs it
+    assert all(TASK_POLICY_FLAGS[t].get("force_position_dims") for t in STEP_FIT_TASKS)
+    assert {t for t, s in GUIDANCE_SCALES.items() if s.get("guard_each_step")} <= set(STEP_FIT_TASKS)
     for task in TASKS:
         pipeline = TaskPipeline(task, BUDGETS["full"], tmp_path)
-        assert pipeline.checkpoint == pipeline.dir / (FITTED if task in FORCE_FIT_TASKS else CHECKPOINT)
-    given = TaskPipeline(FORCE_FIT_TASKS[0], BUDGETS["full"], tmp_path, checkpoint=tmp_path / "ckpt")
-    assert not given.fits_force and given.checkpoint == tmp_path / "ckpt"  # a given checkpoint is used as it is
+        expected = STEP_FITTED if task in STEP_FIT_TASKS else FITTED if task in FORCE_FIT_TASKS else CHECKPOINT
+        assert pipeline.checkpoint == pipeline.dir / expected
+    for task in FORCE_FIT_TASKS + STEP_FIT_TASKS:
+        given = TaskPipeline(task, BUDGETS["full"], tmp_path, checkpoint=tmp_path / "ckpt")
+        assert not given.fits_force and not given.fits_step_force
+        assert given.checkpoint == tmp_path / "ckpt"  # a given checkpoint is used as it is
 
 
 def test_drink_choice_targets_are_the_drinks_positions_and_choice_done_their_held_flags():

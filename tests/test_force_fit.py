@@ -7,7 +7,7 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_ragdiff.force_fit import fit_force_head, load_columns, save_fitted
+from lerobot_ragdiff.force_fit import fit_force_head, fit_step_force_head, load_columns, save_fitted
 from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
 from lerobot_ragdiff.scripts import fit_force
 from test_policy import make_config
@@ -129,6 +129,67 @@ def test_cli_reads_a_lerobot_dataset_and_names_a_bad_path(tmp_path, capsys):
     with pytest.raises(SystemExit, match="not a LeRobotDataset"):
         fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={tmp_path}",
                         f"--output_dir={tmp_path / 'out2'}"])
+    for args, match in (([f"--dataset.root={tmp_path / 'data'}", "--rollouts=2", "--env.task=BedBathing-v0"], "not both"),
+                        (["--rollouts=2"], "needs `--env.task`"), (["--rollouts=-1"], ">= 0"), ([], "Give `--dataset.root`")):
+        with pytest.raises(SystemExit, match=match):
+            fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--output_dir={tmp_path / 'out3'}", *args])
+
+
+ARM_STIFFNESS = 800.0  # N/m: a position-controlled arm pressing with the command's offset below the tool
+
+
+def arm_pairs(n: int = 800, seed: int = 0) -> dict[str, np.ndarray]:
+    """(s_t, a_t, f_{t+1}) of an arm whose force follows the commanded offset below the measured tool."""
+    rng = np.random.default_rng(seed)
+    state = rng.uniform([-0.2, -0.2, 0.80], [0.2, 0.2, 1.0], (n, 3))
+    action = state + rng.uniform(-0.03, 0.03, (n, 3))
+    force = ARM_STIFFNESS * np.clip(state[:, 2:] - action[:, 2:], 0.0, None)
+    return {OBS_STATE: state, OBS_ENV_STATE: rng.uniform(0.85, 0.95, (n, 1)), OBS_FORCE: force, "action": action}
+
+
+def test_step_force_model_is_added_fitted_on_pairs_and_reloads(tmp_path):
+    pairs = arm_pairs()
+    policy = contact_policy(pairs)
+    assert policy.step_force_head is None
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    fit = fit_step_force_head(policy, pairs, steps=1500, lr=3e-3, progress=False)
+    assert fit["frames"] == 800 and fit["mse_after"] < 0.1 * fit["mse_before"]
+    assert policy.config.step_force_model and policy.step_force_head is not None
+    after = policy.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # only the new head is new
+    # Its slope in the commanded height, in contact: about -0.8 N/mm (commanding deeper presses harder).
+    s = policy.stats
+    state = torch.cat([s.normalize(torch.tensor(pairs[k], dtype=torch.float32), k) for k in (OBS_STATE, OBS_ENV_STATE)], -1)
+    action = s.normalize(torch.tensor(pairs["action"], dtype=torch.float32), "action").requires_grad_(True)
+    force = s.unnormalize(policy.step_force_head(*policy._step_force_inputs(state, action))[:, None], OBS_FORCE)
+    (grad,) = torch.autograd.grad(force.sum(), action)
+    per_m = 2.0 / float(pairs["action"][:, 2].max() - pairs["action"][:, 2].min())
+    pressing = pairs[OBS_FORCE][:, 0] > 2.0
+    slope = float(np.median(grad[:, 2].numpy()[pressing])) * per_m / 1000.0
+    assert slope == pytest.approx(-ARM_STIFFNESS / 1000.0, rel=0.3)
+    policy.save_pretrained(tmp_path / "fitted")
+    reloaded = RagDiffPolicy.from_pretrained(tmp_path / "fitted").eval()
+    assert reloaded.config.step_force_model
+    with torch.no_grad():
+        inputs = policy._step_force_inputs(state[:5], action[:5].detach())
+        assert torch.allclose(reloaded.step_force_head(*inputs), policy.step_force_head(*inputs))
+
+
+def test_step_force_fit_names_bad_input():
+    pairs = arm_pairs(n=20)
+    policy = contact_policy(pairs)
+    bad = dict(pairs, action=pairs["action"].copy())
+    bad["action"][2, 1] = math.nan
+    with pytest.raises(ValueError, match="`action` holds NaN"):
+        fit_step_force_head(policy, bad, steps=1, progress=False)
+    with pytest.raises(ValueError, match="one action of 3 dimensions"):
+        fit_step_force_head(policy, dict(pairs, action=pairs["action"][:, :2]), steps=1, progress=False)
+    with pytest.raises(ValueError, match="steps"):
+        fit_step_force_head(policy, pairs, steps=0, progress=False)
+    transition = contact_policy(pairs, force_model="transition", force_position_dims=None)
+    with pytest.raises(ValueError, match="force_position_dims"):
+        fit_step_force_head(transition, pairs, steps=1, progress=False)
+    assert policy.step_force_head is None  # nothing was added by a refused fit
 
 
 def shelf_frames(n: int, low: float, high: float, seed: int) -> dict[str, np.ndarray]:
@@ -176,3 +237,36 @@ def test_anchor_dims_are_checked():
         contact_policy(frames, input_features=features, force_anchor_dims=[1, 2, 3])
     with pytest.raises(ValueError, match="belongs to `force_model=contact`"):
         make_config(input_features=features, force_anchor_dims=[0, 1, 2])
+
+
+class _HoldStill:
+    """A runner stand-in that commands the measured tool position (collect_step_pairs' interface)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def act(self, obs, task):
+        return np.asarray(obs["agent_pos"][:3], dtype=np.float32)
+
+
+def test_rollout_pairs_record_the_jittered_executed_action_and_the_force_after_it():
+    import gymnasium as gym
+
+    import gym_caregiving  # noqa: F401
+    from lerobot_ragdiff.force_fit import collect_step_pairs
+
+    env = gym.make("gym_caregiving/BedBathing-v0", obs_type="state", max_episode_steps=6, disable_env_checker=True)
+    runner = _HoldStill(contact_policy(arm_pairs(n=20)))
+    try:
+        pairs = collect_step_pairs(runner, env, seeds=[8000, 8001], noise_std=0.004, progress=False)
+        still = collect_step_pairs(runner, env, seeds=[8000], noise_std=0.0, progress=False)
+        with pytest.raises(ValueError, match="noise_std"):
+            collect_step_pairs(runner, env, seeds=[8000], noise_std=-1.0, progress=False)
+    finally:
+        env.close()
+    assert {k: v.shape for k, v in pairs.items()} == {OBS_STATE: (12, 11), OBS_ENV_STATE: (12, 11),
+                                                     "action": (12, 3), OBS_FORCE: (12, 1)}
+    jitter = pairs["action"] - pairs[OBS_STATE][:, :3]
+    assert 0.002 < jitter.std() < 0.008  # N(0, 4 mm) on the commanded position
+    np.testing.assert_allclose(still["action"], still[OBS_STATE][:, :3], atol=1e-6)
+    assert np.isfinite(pairs[OBS_FORCE]).all() and (pairs[OBS_FORCE] >= 0).all()

@@ -446,3 +446,58 @@ def test_replan_on_force_replans_when_the_measured_force_exceeds_the_guiding_lim
 def test_replan_on_force_is_checked():
     with pytest.raises(ValueError, match="replan_on_force"):
         GuidanceConfig(replan_on_force="yes").validate()
+
+
+class _OffsetForce(torch.nn.Module):
+    """h_phi as a stiff arm: 1 N per mm that the first position's command lies below the measured one
+    (normalised over [0, 5] N as `force_stats` has it)."""
+
+    def forward(self, state, action, offset):
+        newtons = 1000.0 * torch.relu(-offset[..., 0])
+        return newtons / 5 * 2 - 1
+
+
+def step_guard_policy(**guidance):
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
+                         step_force_model=True, sampler="value",
+                         guidance=GuidanceConfig(preference={"force_threshold": 3.0}, **guidance))
+    policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()
+    policy.step_force_head = _OffsetForce()
+    return config, policy
+
+
+@pytest.mark.parametrize("guarded", [True, False])
+def test_step_guard_projects_each_executed_action_under_the_limit(guarded):
+    _, policy = step_guard_policy(guard_iters=400, guard_max_step=0.01)
+    # the tool measured at the top of its range (5 m): every command lies below it and presses
+    obs = {"observation.state": torch.full((1, 2), 1.0), "observation.environment_state": torch.zeros(1, 6),
+           "observation.force": torch.full((1, 1), -1.0)}
+    with torch.inference_mode():  # as lerobot-eval runs policies
+        policy.reset()
+        policy.select_action(obs)
+        policy._step_guard_limits = [(0, 3.0)] if guarded else []  # what chunk_guidance sets for a guard mode
+        policy._queues["action"][0] = torch.zeros(1, 3)  # the next planned action: 2.5 m, far below the tool
+        planned = policy._queues["action"][0].clone()
+        action = policy.select_action(obs)
+        state = policy._state_features(policy._queued_window())
+        force = lambda a: policy.stats.unnormalize(  # noqa: E731
+            policy.step_force_head(*policy._step_force_inputs(state, a)).unsqueeze(-1), "observation.force")
+    assert float(force(planned)) > 3.0  # the plan presses too hard: the check below is not vacuous
+    if guarded:
+        assert float(force(action)) <= 3.0 + 1e-3
+        assert float((action - planned).abs().max()) > 0
+    else:
+        assert torch.equal(action, planned)
+
+
+def test_step_guard_needs_a_step_force_model():
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
+                         sampler="ragdiff_guard", guidance=GuidanceConfig(guard_each_step=True))
+    policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()
+    window = {"observation.state": torch.zeros(1, 2, 2), "observation.environment_state": torch.zeros(1, 2, 6)}
+    with pytest.raises(ValueError, match="needs a step force model"):
+        policy.chunk_guidance(window)
+    with pytest.raises(ValueError, match="force_position_dims"):
+        make_config(input_features=FORCE_INPUTS, step_force_model=True)
+    with pytest.raises(ValueError, match="guard_each_step"):
+        GuidanceConfig(guard_each_step=1).validate()

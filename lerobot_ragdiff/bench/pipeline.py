@@ -1,5 +1,6 @@
 """The benchmark's build stages for one task: record demonstrations, train the base policy with the
-unchanged `lerobot-train`, fit g_phi further (FORCE_FIT_TASKS only), build PrefMem. Each stage runs the
+unchanged `lerobot-train`, fit g_phi further (FORCE_FIT_TASKS only), fit the step force model h_phi on
+the base's own rollouts (STEP_FIT_TASKS only), build PrefMem. Each stage runs the
 project's (or LeRobot's) CLI in a subprocess, logs to `<task dir>/logs/`, and leaves a `.done` marker,
 so a rerun skips finished stages and resumes an interrupted recording or training where it stopped.
 """
@@ -15,12 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, TASK_GUIDANCE, Budget, env_flags,
-                    make_env_config, policy_flags, task_slug)
+from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED, STEP_FIT_TASKS,
+                    TASK_GUIDANCE, Budget, env_flags, make_env_config, policy_flags, task_slug)
 
 BIN = Path(sys.executable).parent
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 FITTED = Path("force_fit") / "pretrained_model"
+STEP_FITTED = Path("step_fit") / "pretrained_model"
 
 
 class StageError(RuntimeError):
@@ -65,8 +67,8 @@ def population_constraint(task: str, n_users: int = 20) -> dict:
 
 
 class TaskPipeline:
-    """Record -> train -> (fit g_phi further) -> build PrefMem for one task under one budget, in
-    `root/<task>/`."""
+    """Record -> train -> (fit g_phi further) -> (fit h_phi on rollouts) -> build PrefMem for one task
+    under one budget, in `root/<task>/`."""
 
     def __init__(self, task: str, budget: Budget, root: Path, dataset_root: Path | None = None,
                  checkpoint: Path | None = None, seed: int = 0):
@@ -86,10 +88,21 @@ class TaskPipeline:
         return self.given_checkpoint is None and self.task in FORCE_FIT_TASKS and self.budget.force_fit_steps > 0
 
     @property
+    def fits_step_force(self) -> bool:
+        """Whether h_phi is fitted on the base's rollouts after training (as `fits_force`)."""
+        return self.given_checkpoint is None and self.task in STEP_FIT_TASKS and self.budget.step_fit_rollouts > 0
+
+    @property
     def checkpoint(self) -> Path:
         """The checkpoint PrefMem and every cell use."""
         if self.given_checkpoint is not None:
             return self.given_checkpoint
+        if self.fits_step_force:
+            return self.dir / STEP_FITTED
+        return self._trained_checkpoint
+
+    @property
+    def _trained_checkpoint(self) -> Path:
         return self.dir / (FITTED if self.fits_force else CHECKPOINT)
 
     @property
@@ -101,7 +114,7 @@ class TaskPipeline:
 
     def run(self, progress=None) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        for stage in ("record", "train", "force_fit", "memory"):
+        for stage in ("record", "train", "force_fit", "step_fit", "memory"):
             if progress is not None:
                 progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
             if not self._done(stage).exists():
@@ -154,6 +167,16 @@ class TaskPipeline:
                 f"--dataset.root={self.dataset_root}", f"--output_dir={self.dir / FITTED}",
                 f"--steps={self.budget.force_fit_steps}", f"--seed={self.seed}"]
         run_logged(args, self.logs / "force_fit.log", f"fitting g_phi for {self.task}")
+
+    def _step_fit(self) -> None:
+        if not self.fits_step_force:
+            return
+        b = self.budget
+        args = [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self._trained_checkpoint}",
+                f"--rollouts={b.step_fit_rollouts}", f"--env.task={self.task}", f"--rollout_seed={STEP_FIT_SEED}",
+                f"--output_dir={self.dir / STEP_FITTED}", f"--steps={b.step_fit_steps}", "--batch_size=256",
+                f"--seed={self.seed}"]
+        run_logged(args, self.logs / "step_fit.log", f"fitting h_phi for {self.task}")
 
     def _memory(self) -> None:
         shutil.rmtree(self.memory_root, ignore_errors=True)  # a build killed halfway

@@ -53,6 +53,12 @@ TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2},
 # 0.20 to 0.48 N/mm (the sponge: 0.5). BedBathing's did not gain: the correlation stayed at 0.5 and
 # the error in contact grew, since its contact model's error is where the tool cannot reach its target.
 FORCE_FIT_TASKS = ("ShelfCleaning-v0",)
+# Tasks whose checkpoint gets a step force model h_phi fitted on its own rollouts (`Budget.step_fit_*`,
+# `lerobot-ragdiff-fit-force --rollouts`, env seeds STEP_FIT_SEED on), for the per-step guardrail
+# (`guidance.guard_each_step` in GUIDANCE_SCALES). Fitted on BedBathing's demonstrations instead it
+# predicted the policy's executed actions with R 0.05 in contact; on 80 rollouts, 0.74 (docs, run T).
+STEP_FIT_TASKS = ("BedBathing-v0",)
+STEP_FIT_SEED = 8000
 
 
 def policy_flags(task: str) -> dict:
@@ -82,9 +88,13 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # replanning when the measured force passes the limit (replan_on_force) moved RAG-Diff from 0.71 /
     # 0.27 / 0.03 to 0.72 / 0.22 / 0.03 and the guardrail from 0.69 / 0.18 to 0.70 / 0.14; value 0.2 and
     # force weight 0.05 with it gave 0.72 / 0.25 and 0.70 / 0.27. On 36 validation users (Q2, trials
-    # 2-3) RAG-Diff's rate went from 0.56 to 0.52 (DP and CG-DP 0.60).
+    # 2-3) RAG-Diff's rate went from 0.56 to 0.52 (DP and CG-DP 0.60). The guardrail projecting each
+    # executed action under h_phi (guard_each_step, STEP_FIT_TASKS; run T) instead of the chunk under
+    # g_phi: 0.72 / 0.15 at 5 iterations, 0.74 / 0.13 at 8, 0.69 / 0.11 at 12; 8 without replanning
+    # 0.70 / 0.14. Only the guardrail reads these two.
     "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
-                      "value_term_weights": {"force": 0.1}, "replan_on_force": True},
+                      "value_term_weights": {"force": 0.1}, "replan_on_force": True,
+                      "guard_each_step": True, "guard_iters": 8},
     # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
     # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30. On run P's base (a
@@ -167,6 +177,9 @@ class Budget:
     num_workers: int = 0
     # Updates of g_phi alone after training (`lerobot-ragdiff-fit-force`), for FORCE_FIT_TASKS.
     force_fit_steps: int = 0
+    # Rollouts of the base and updates of h_phi on them, for STEP_FIT_TASKS (0 rollouts: none).
+    step_fit_rollouts: int = 0
+    step_fit_steps: int = 0
     task_demos: tuple[tuple[str, int], ...] = ()
     task_train_steps: tuple[tuple[str, int], ...] = ()
 
@@ -181,7 +194,7 @@ BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40,
-                    force_fit_steps=20),
+                    force_fit_steps=20, step_fit_rollouts=2, step_fit_steps=20),
     # The docs' table. Training runs at 2-3 steps/s on 2 CPU cores with two loader workers (run H;
     # LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
     # session. The docs' figures (runs D, G, H and I) come from bases trained with these entries:
@@ -191,7 +204,7 @@ BUDGETS = {
     # get 200 demos.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
-                   force_fit_steps=20_000,
+                   force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000,
                    task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),

@@ -1,8 +1,16 @@
 """``lerobot-ragdiff-fit-force``: fit a trained checkpoint's contact force model g_phi further on its
-dataset's frames, and write the result as a new pretrained_model folder (the checkpoint is kept).
+dataset's frames, or add a step force model h_phi fitted on the policy's own rollouts, and write the
+result as a new pretrained_model folder (the checkpoint is kept).
 
     lerobot-ragdiff-fit-force --policy.path=CKPT --dataset.root=D --output_dir=OUT
         [--steps=20000] [--lr=1e-3] [--batch_size=64] [--seed=0]
+    lerobot-ragdiff-fit-force --policy.path=CKPT --rollouts=80 --env.task=BedBathing-v0 --output_dir=OUT
+        [--rollout_noise=0.004] [--rollout_seed=8000] [--steps=20000] ...
+
+With `--rollouts=N` the checkpoint (as `dp`) runs N episodes of the benchmark task `--env.task` on
+env seeds `--rollout_seed` on, its executed positions jittered by N(0, `--rollout_noise`) metres; h_phi
+is fitted on the steps (for `--policy.guidance.guard_each_step=true`). Keep those seeds apart from the
+episodes you evaluate on.
 
 Only the force head changes (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
 --policy.path=OUT` and PrefMem use OUT as they used CKPT. `benchmarks/bench_force_model.py` compares
@@ -21,7 +29,11 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lerobot-ragdiff-fit-force", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy.path", dest="policy_path", type=Path, required=True)
-    parser.add_argument("--dataset.root", dest="root", type=Path, required=True)
+    parser.add_argument("--dataset.root", dest="root", type=Path, default=None)
+    parser.add_argument("--rollouts", type=int, default=0, help="fit h_phi on this many rollouts instead")
+    parser.add_argument("--env.task", dest="env_task", default=None, help="the benchmark task to roll out in")
+    parser.add_argument("--rollout_noise", type=float, default=0.004, help="std of the position jitter [m]")
+    parser.add_argument("--rollout_seed", type=int, default=8000, help="first env seed of the rollouts")
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -39,16 +51,52 @@ def main(argv: list[str] | None = None) -> None:
     try:
         if not (args.policy_path / "config.json").is_file():
             raise ValueError(f"{args.policy_path} is not a pretrained_model folder (no config.json).")
-        if not (args.root / "meta" / "info.json").is_file():
-            raise ValueError(f"{args.root} is not a LeRobotDataset (no meta/info.json).")
+        if args.rollouts < 0:
+            raise ValueError(f"`--rollouts` must be >= 0. Got {args.rollouts}.")
+        if args.rollouts and args.root is not None:
+            raise ValueError("Give either `--dataset.root` (fit g_phi) or `--rollouts` (fit h_phi), not both.")
+        if args.rollouts and args.env_task is None:
+            raise ValueError("`--rollouts` needs `--env.task`, the task to roll the policy out in.")
+        if not args.rollouts:
+            if args.root is None:
+                raise ValueError("Give `--dataset.root` (fit g_phi on its frames) or `--rollouts` (fit h_phi).")
+            if not (args.root / "meta" / "info.json").is_file():
+                raise ValueError(f"{args.root} is not a LeRobotDataset (no meta/info.json).")
         check_output_dir(args.policy_path, args.output_dir)  # before minutes of fitting, not after
         policy = RagDiffPolicy.from_pretrained(args.policy_path).eval()
-        fit = fit_force_head(policy, load_columns(args.root), args.steps, args.lr, args.batch_size, args.seed)
+        if args.rollouts:
+            fit, head, of = _fit_on_rollouts(policy, args), "h_phi", f" of {args.rollouts} rollouts"
+        else:
+            fit = fit_force_head(policy, load_columns(args.root), args.steps, args.lr, args.batch_size, args.seed)
+            head, of = "g_phi", ""
         out = save_fitted(policy, args.policy_path, args.output_dir)
     except ValueError as err:
         sys.exit(f"lerobot-ragdiff-fit-force: error: {err}")
-    print(f"g_phi fitted for {args.steps} steps on {fit['frames']} frames: mean squared error (normalised "
+    print(f"{head} fitted for {args.steps} steps on {fit['frames']} frames{of}: mean squared error (normalised "
           f"force) {fit['mse_before']:.4f} -> {fit['mse_after']:.4f}; wrote {out}")
+
+
+def _fit_on_rollouts(policy, args) -> dict:
+    from lerobot_ragdiff.bench.tasks import EVAL_N_ACTION_STEPS, make_env_config
+    from lerobot_ragdiff.evaluation import PolicyRunner, make_env
+    from lerobot_ragdiff.force_fit import collect_step_pairs, fit_step_force_head
+
+    env_cfg = make_env_config(args.env_task)
+    # The base's own actions (`dp`), executed as the benchmark executes them: what the guard will project.
+    cfg = policy.config
+    saved = cfg.sampler, cfg.n_action_steps
+    cfg.sampler, cfg.n_action_steps = "dp", EVAL_N_ACTION_STEPS.get(args.env_task, cfg.n_action_steps)
+    policy.reset()
+    env = make_env(env_cfg)
+    try:
+        pairs = collect_step_pairs(PolicyRunner(policy, env_cfg, args.policy_path), env,
+                                   range(args.rollout_seed, args.rollout_seed + args.rollouts),
+                                   args.rollout_noise, seed=args.seed)
+    finally:
+        env.close()
+        cfg.sampler, cfg.n_action_steps = saved
+        policy.reset()
+    return fit_step_force_head(policy, pairs, args.steps, args.lr, args.batch_size, args.seed)
 
 
 if __name__ == "__main__":
