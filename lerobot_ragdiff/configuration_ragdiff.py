@@ -71,6 +71,13 @@ class GuidanceConfig:
             g_phi's error bounds how well a plan keeps the limit (docs/benchmarks.md, run R); this
             acts on what is measured. On BedBathing's validation episodes RAG-Diff's force rate fell
             from 0.27 to 0.22 at the same success (run S, docs).
+        replan_on_predicted_force: False (default). True: the value-guided modes also replan at the
+            step the step force model h_phi (`step_force_model`) predicts that the next planned action,
+            from the current observation, will press over the limit that guided the chunk: before the
+            excess, not after it, which replanning at a measured excess cannot be (the sponge
+            overshoots as it lands). Needs a checkpoint with h_phi (`lerobot-ragdiff-fit-force
+            --rollouts`). On BedBathing's validation episodes RAG-Diff's force rate fell from 0.22 to
+            0.12 at 0.71 success (DP 0.76 / 0.34; run T, docs).
         guard_each_step: False (default): the guardrail projects the sampled chunk under g_phi's force
             limit. True: it projects each action as it is executed instead, under the step force model
             h_phi (`step_force_model`) given the current observation, the measured tool position
@@ -102,6 +109,7 @@ class GuidanceConfig:
     choice_targets: dict | None = None
     choice_done: dict | None = None
     replan_on_force: bool = False
+    replan_on_predicted_force: bool = False
     guard_each_step: bool = False
 
     def validate(self) -> None:
@@ -145,7 +153,7 @@ class GuidanceConfig:
                                  f"environment-state index. Got {choice!r}: {dim!r}.")
         if self.choice_done:
             self.choice_done = {str(k): v for k, v in self.choice_done.items()}
-        for name in ("replan_on_force", "guard_each_step"):
+        for name in ("replan_on_force", "replan_on_predicted_force", "guard_each_step"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`guidance.{name}` must be true or false. Got {getattr(self, name)!r}.")
         from .preferences import Preference

@@ -63,21 +63,23 @@ class ContactForceModel(nn.Module):
 class StepForceModel(nn.Module):
     """MLP on (state features, action, commanded tool offset) -> normalised force one step later.
 
-    The offset is the commanded tool position minus the measured one, in units of `OFFSET_SCALE`: a
-    position-controlled arm presses with a force that follows it, and its millimetres are all but
-    lost in positions normalised over a workspace of metres. On demonstrations the offset also
-    carries the expert's own force regulation, so the model is fitted on the policy's rollouts
-    (force_fit.collect_step_pairs), where it predicts the policy's executed actions.
+    The offset is the commanded tool position minus the measured one, both in the action's
+    normalisation, in units of `OFFSET_SCALE`: a position-controlled arm presses with a force that
+    follows it, and its millimetres are all but lost in positions normalised over a workspace of
+    metres (0.01 of the normalised range is 1-3 mm of a BedBathing TCP target, 2.6 px in PushT).
+    On demonstrations the offset also carries the expert's own force regulation, so the model is
+    fitted on the policy's rollouts (force_fit.collect_step_pairs), where it predicts the policy's
+    executed actions.
     """
 
-    OFFSET_SCALE = 0.01  # m
+    OFFSET_SCALE = 0.01  # normalised action units
 
     def __init__(self, state_dim: int, action_dim: int, offset_dim: int, hidden: int):
         super().__init__()
         self.net = _mlp(state_dim + action_dim + offset_dim, hidden, 1)
 
     def forward(self, state: Tensor, action: Tensor, offset: Tensor) -> Tensor:
-        """state (..., S), action (..., A), offset (..., P) in metres -> force (...)."""
+        """state (..., S), action (..., A), offset (..., P) in normalised action units -> force (...)."""
         state = state.expand(*action.shape[:-1], state.shape[-1])
         return self.net(torch.cat([state, action, offset / self.OFFSET_SCALE], dim=-1)).squeeze(-1)
 

@@ -272,11 +272,13 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _step_force_inputs(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """h_phi's inputs from normalised state features (..., F) and actions (..., A): those two and the
-        commanded tool offset in metres (the commanded minus the measured tool position)."""
+        commanded tool offset, the commanded minus the measured tool position in the action's
+        normalisation (the measured one written into an action)."""
         dims, n_state = list(self.config.force_position_dims), self.config.robot_state_feature.shape[0]
-        measured = self.stats.unnormalize(state[..., :n_state], OBS_STATE)[..., dims]
-        commanded = self.stats.unnormalize(action, ACTION)[..., self._position_dims(len(dims))]
-        return state, action, commanded - measured
+        commanded = self._position_dims(len(dims))
+        at_tool = self.stats.unnormalize(action.detach(), ACTION).clone()
+        at_tool[..., commanded] = self.stats.unnormalize(state[..., :n_state], OBS_STATE)[..., dims]
+        return state, action, action[..., commanded] - self.stats.normalize(at_tool, ACTION)[..., commanded]
 
     def _step_force_loss(self, batch: dict[str, Tensor]) -> Tensor:
         """h_phi on (s_t, a_t) pairs against the force measured at the next observation."""
@@ -519,7 +521,7 @@ class RagDiffPolicy(PreTrainedPolicy):
     def chunk_guidance(self, window: dict[str, Tensor], tasks: list[str] | None = None,
                        context: Tensor | None = None) -> ChunkGuidance:
         """Everything the sampler needs for this chunk: prompt tokens, the cost J, the guardrail."""
-        mode = self.config.sampler
+        mode, g = self.config.sampler, self.config.guidance
         terms = MODE_TERMS[mode]
         if not terms:
             return ChunkGuidance()
@@ -542,8 +544,11 @@ class RagDiffPolicy(PreTrainedPolicy):
         self._guiding_force_limits = [
             (i, p.force_threshold) for i, p in enumerate(preferences)
             if p is not None and math.isfinite(p.force_threshold)
-        ] if "value" in terms and self.config.guidance.replan_on_force else []
-        each_step = "guard" in terms and self.config.guidance.guard_each_step
+        ] if "value" in terms and (g.replan_on_force or g.replan_on_predicted_force) else []
+        if self._guiding_force_limits and g.replan_on_predicted_force and self.step_force_head is None:
+            raise ValueError("`guidance.replan_on_predicted_force` needs a step force model h_phi, which this "
+                             "checkpoint lacks; add one with `lerobot-ragdiff-fit-force --rollouts=N`.")
+        each_step = "guard" in terms and g.guard_each_step
         if each_step and self.step_force_head is None:
             raise ValueError("`guidance.guard_each_step` needs a step force model h_phi, which this checkpoint "
                              "lacks; add one with `lerobot-ragdiff-fit-force --rollouts=N`.")
@@ -628,11 +633,21 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _guiding_force_limit_exceeded(self, batch: dict[str, Tensor]) -> bool:
         """Whether a sample's measured force is over the limit that guided its current chunk
-        (`guidance.replan_on_force`)."""
-        if not self._guiding_force_limits or OBS_FORCE not in batch:
+        (`guidance.replan_on_force`), or h_phi predicts that its next planned action will press over
+        it (`guidance.replan_on_predicted_force`)."""
+        g = self.config.guidance
+        if not self._guiding_force_limits:
             return False
-        force = self._current(batch, OBS_FORCE)
-        return any(float(force[i].max()) > limit for i, limit in self._guiding_force_limits if i < len(force))
+        if g.replan_on_force and OBS_FORCE in batch:
+            force = self._current(batch, OBS_FORCE)
+            if any(float(force[i].max()) > limit for i, limit in self._guiding_force_limits if i < len(force)):
+                return True
+        if g.replan_on_predicted_force:
+            state, planned = self._state_features(self._queued_window()), self._queues[ACTION][0]
+            force = self.stats.unnormalize(
+                self.step_force_head(*self._step_force_inputs(state, planned)).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+            return any(float(force[i]) > limit for i, limit in self._guiding_force_limits if i < len(force))
+        return False
 
     @staticmethod
     def _flag_set(env_state: Tensor, sample: int, dim: int) -> bool:

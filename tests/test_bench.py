@@ -172,7 +172,7 @@ def test_only_the_force_fit_tasks_use_a_refitted_checkpoint(tmp_path):
         pipeline = TaskPipeline(task, BUDGETS["full"], tmp_path)
         expected = STEP_FITTED if task in STEP_FIT_TASKS else FITTED if task in FORCE_FIT_TASKS else CHECKPOINT
         assert pipeline.checkpoint == pipeline.dir / expected
-    for task in FORCE_FIT_TASKS + STEP_FIT_TASKS:
+    for task in (*FORCE_FIT_TASKS, *STEP_FIT_TASKS):
         given = TaskPipeline(task, BUDGETS["full"], tmp_path, checkpoint=tmp_path / "ckpt")
         assert not given.fits_force and not given.fits_step_force
         assert given.checkpoint == tmp_path / "ckpt"  # a given checkpoint is used as it is

@@ -501,3 +501,32 @@ def test_step_guard_needs_a_step_force_model():
         make_config(input_features=FORCE_INPUTS, step_force_model=True)
     with pytest.raises(ValueError, match="guard_each_step"):
         GuidanceConfig(guard_each_step=1).validate()
+
+
+@pytest.mark.parametrize("predicted", [True, False])
+def test_replan_on_predicted_force_replans_before_a_planned_action_presses_over_the_limit(predicted):
+    config, policy = step_guard_policy(replan_on_predicted_force=predicted)
+    obs = {"observation.state": torch.full((1, 2), 1.0), "observation.environment_state": torch.zeros(1, 6),
+           "observation.force": torch.full((1, 1), -1.0)}  # measured: 0 N, under the limit
+    with torch.inference_mode():
+        policy.reset()
+        policy.select_action(obs)
+        left = len(policy._queues["action"])
+        policy._queues["action"][0] = torch.ones(1, 3)  # at the tool (5 m): h_phi predicts 0 N
+        policy.select_action(obs)
+        assert len(policy._queues["action"]) == left - 1  # under the limit: the chunk goes on
+        policy._queues["action"][0] = torch.zeros(1, 3)  # 2.5 m below the tool: 2,500 N predicted
+        policy.select_action(obs)
+        assert len(policy._queues["action"]) == (config.n_action_steps - 1 if predicted else left - 2)
+
+
+def test_replan_on_predicted_force_needs_a_step_force_model():
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
+                         sampler="value", guidance=GuidanceConfig(replan_on_predicted_force=True,
+                                                                  preference={"force_threshold": 3.0}))
+    policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()
+    window = {"observation.state": torch.zeros(1, 2, 2), "observation.environment_state": torch.zeros(1, 2, 6)}
+    with pytest.raises(ValueError, match="replan_on_predicted_force` needs a step force model"):
+        policy.chunk_guidance(window)
+    with pytest.raises(ValueError, match="replan_on_predicted_force"):
+        GuidanceConfig(replan_on_predicted_force="yes").validate()

@@ -174,6 +174,7 @@ class TaskPipeline:
         b = self.budget
         args = [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self._trained_checkpoint}",
                 f"--rollouts={b.step_fit_rollouts}", f"--env.task={self.task}", f"--rollout_seed={STEP_FIT_SEED}",
+                f"--rollout_noise={STEP_FIT_TASKS[self.task]}",
                 f"--output_dir={self.dir / STEP_FITTED}", f"--steps={b.step_fit_steps}", "--batch_size=256",
                 f"--seed={self.seed}"]
         run_logged(args, self.logs / "step_fit.log", f"fitting h_phi for {self.task}")

@@ -57,7 +57,9 @@ FORCE_FIT_TASKS = ("ShelfCleaning-v0",)
 # `lerobot-ragdiff-fit-force --rollouts`, env seeds STEP_FIT_SEED on), for the per-step guardrail
 # (`guidance.guard_each_step` in GUIDANCE_SCALES). Fitted on BedBathing's demonstrations instead it
 # predicted the policy's executed actions with R 0.05 in contact; on 80 rollouts, 0.74 (docs, run T).
-STEP_FIT_TASKS = ("BedBathing-v0",)
+# The value is the std of the jitter on the rollouts' executed positions, in action units (metres of
+# the caregiving TCP, pixels of the PushT agent).
+STEP_FIT_TASKS: dict[str, float] = {"BedBathing-v0": 0.004}
 STEP_FIT_SEED = 8000
 
 
@@ -91,10 +93,12 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 2-3) RAG-Diff's rate went from 0.56 to 0.52 (DP and CG-DP 0.60). The guardrail projecting each
     # executed action under h_phi (guard_each_step, STEP_FIT_TASKS; run T) instead of the chunk under
     # g_phi: 0.72 / 0.15 at 5 iterations, 0.74 / 0.13 at 8, 0.69 / 0.11 at 12; 8 without replanning
-    # 0.70 / 0.14. Only the guardrail reads these two.
+    # 0.70 / 0.14; refitted with the offset normalised, 0.75 / 0.14 at 8 and 0.75 / 0.13 at 12. Only the
+    # guardrail reads these two. Replanning also where h_phi predicts the next action to press over the
+    # limit (replan_on_predicted_force): RAG-Diff 0.72 / 0.22 -> 0.71 / 0.12, the guardrail 0.70 / 0.09.
     "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
                       "value_term_weights": {"force": 0.1}, "replan_on_force": True,
-                      "guard_each_step": True, "guard_iters": 8},
+                      "replan_on_predicted_force": True, "guard_each_step": True, "guard_iters": 12},
     # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
     # both violation rates most; 0.2 cost 0.04 of success, 0.3 (40 episodes) 0.30. On run P's base (a

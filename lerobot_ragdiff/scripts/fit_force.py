@@ -8,11 +8,11 @@ result as a new pretrained_model folder (the checkpoint is kept).
         [--rollout_noise=0.004] [--rollout_seed=8000] [--steps=20000] ...
 
 With `--rollouts=N` the checkpoint (as `dp`) runs N episodes of the benchmark task `--env.task` on
-env seeds `--rollout_seed` on, its executed positions jittered by N(0, `--rollout_noise`) metres; h_phi
-is fitted on the steps (for `--policy.guidance.guard_each_step=true`). Keep those seeds apart from the
-episodes you evaluate on.
+env seeds `--rollout_seed` on, its executed positions jittered by N(0, `--rollout_noise`) in action
+units (metres for the caregiving TCP); h_phi is fitted on the steps (for
+`--policy.guidance.guard_each_step=true`). Keep those seeds apart from the episodes you evaluate on.
 
-Only the force head changes (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
+Only the force head changes (or h_phi is added) (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
 --policy.path=OUT` and PrefMem use OUT as they used CKPT. `benchmarks/bench_force_model.py` compares
 the two heads.
 """
@@ -32,7 +32,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--dataset.root", dest="root", type=Path, default=None)
     parser.add_argument("--rollouts", type=int, default=0, help="fit h_phi on this many rollouts instead")
     parser.add_argument("--env.task", dest="env_task", default=None, help="the benchmark task to roll out in")
-    parser.add_argument("--rollout_noise", type=float, default=0.004, help="std of the position jitter [m]")
+    parser.add_argument("--rollout_noise", type=float, default=0.004,
+                        help="std of the jitter on the executed positions, in action units (e.g. metres)")
     parser.add_argument("--rollout_seed", type=int, default=8000, help="first env seed of the rollouts")
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--steps", type=int, default=20_000)
