@@ -541,21 +541,17 @@ class RagDiffPolicy(PreTrainedPolicy):
                 preferences[i] = stated if preferences[i] is None else preferences[i].merged_with(stated)
         preferences = self._without_reached_goals(preferences, window)
         self._goals_until_done = self._goals_with_done_flag(preferences) if terms & {"value", "sr"} else []
-        self._guiding_force_limits = [
-            (i, p.force_threshold) for i, p in enumerate(preferences)
-            if p is not None and math.isfinite(p.force_threshold)
-        ] if "value" in terms and (g.replan_on_force or g.replan_on_predicted_force) else []
-        if self._guiding_force_limits and g.replan_on_predicted_force and self.step_force_head is None:
-            raise ValueError("`guidance.replan_on_predicted_force` needs a step force model h_phi, which this "
-                             "checkpoint lacks; add one with `lerobot-ragdiff-fit-force --rollouts=N`.")
+        limits = [(i, p.force_threshold) for i, p in enumerate(preferences)
+                  if p is not None and math.isfinite(p.force_threshold) and p.force_threshold > 0]
+        replans = "value" in terms and (g.replan_on_force or g.replan_on_predicted_force)
         each_step = "guard" in terms and g.guard_each_step
-        if each_step and self.step_force_head is None:
-            raise ValueError("`guidance.guard_each_step` needs a step force model h_phi, which this checkpoint "
-                             "lacks; add one with `lerobot-ragdiff-fit-force --rollouts=N`.")
-        self._step_guard_limits = [
-            (i, p.force_threshold) for i, p in enumerate(preferences)
-            if p is not None and math.isfinite(p.force_threshold) and p.force_threshold > 0
-        ] if each_step else []
+        for name, used in (("replan_on_predicted_force", replans and g.replan_on_predicted_force),
+                           ("guard_each_step", each_step)):
+            if used and self.step_force_head is None:
+                raise ValueError(f"`guidance.{name}` needs a step force model h_phi, which this checkpoint "
+                                 "lacks; add one with `lerobot-ragdiff-fit-force --rollouts=N`.")
+        self._guiding_force_limits = limits if replans else []
+        self._step_guard_limits = limits if each_step else []
         state = self._state_features(window)
         guidance = ChunkGuidance()
         if "attn" in terms:
