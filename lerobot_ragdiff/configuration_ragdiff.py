@@ -271,8 +271,9 @@ class RagDiffConfig(DiffusionConfig):
             that moves from one episode to the next is at the same input wherever it stands. On held-out
             ShelfCleaning demonstrations g_phi's correlation in contact rose from 0.54 to 0.63, and
             RAG-Diff's force rate on validation episodes fell from 0.50x DP's to 0.41x (run R, docs).
-        step_force_model: Also keep a step force model h_phi(s_t, a_t) -> f_{t+1} for the per-step
-            guardrail (`guidance.guard_each_step`), reading the commanded tool offset a_t - x_t
+        step_force_model: Also keep a step force model h_phi(s_t, a_t) -> f_{t+1} for replanning before
+            a predicted excess and the per-step guardrail (`guidance.replan_on_predicted_force`,
+            `guidance.guard_each_step`), reading the commanded tool offset a_t - x_t
             (`force_position_dims`) as an input of its own. `lerobot-ragdiff-fit-force --rollouts=N`
             adds it to a trained checkpoint, fitted on N rollouts of the policy itself: fitted on
             demonstrations it learns the expert's force regulation, and on BedBathing it predicted the
