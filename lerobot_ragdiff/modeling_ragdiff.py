@@ -541,8 +541,8 @@ class RagDiffPolicy(PreTrainedPolicy):
                 preferences[i] = stated if preferences[i] is None else preferences[i].merged_with(stated)
         preferences = self._without_reached_goals(preferences, window)
         self._goals_until_done = self._goals_with_done_flag(preferences) if terms & {"value", "sr"} else []
-        limits = [(i, p.force_threshold) for i, p in enumerate(preferences)
-                  if p is not None and math.isfinite(p.force_threshold) and p.force_threshold > 0]
+        limits = [(i, p.force_threshold) for i, p in enumerate(preferences)  # a region-only preference: None
+                  if p is not None and p.force_threshold is not None and 0 < p.force_threshold < math.inf]
         replans = "value" in terms and (g.replan_on_force or g.replan_on_predicted_force)
         each_step = "guard" in terms and g.guard_each_step
         for name, used in (("replan_on_predicted_force", replans and g.replan_on_predicted_force),
