@@ -130,7 +130,9 @@ def test_cli_reads_a_lerobot_dataset_and_names_a_bad_path(tmp_path, capsys):
         fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={tmp_path}",
                         f"--output_dir={tmp_path / 'out2'}"])
     for args, match in (([f"--dataset.root={tmp_path / 'data'}", "--rollouts=2", "--env.task=BedBathing-v0"], "not both"),
-                        (["--rollouts=2"], "needs `--env.task`"), (["--rollouts=-1"], ">= 0"), ([], "Give `--dataset.root`")):
+                        (["--rollouts=2"], "needs `--env.task`"), (["--rollouts=-1"], ">= 0"), ([], "Give `--dataset.root`"),
+                        (["--rollouts=2", "--env.task=Nope"], "Unknown benchmark task 'Nope'"),
+                        (["--rollouts=2", "--env.task=BedBathing,ShelfCleaning"], "names one task")):
         with pytest.raises(SystemExit, match=match):
             fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--output_dir={tmp_path / 'out3'}", *args])
 

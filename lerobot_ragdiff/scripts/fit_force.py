@@ -10,9 +10,10 @@ result as a new pretrained_model folder (the checkpoint is kept).
 With `--rollouts=N` the checkpoint (as `dp`) runs N episodes of the benchmark task `--env.task` on
 env seeds `--rollout_seed` on, its executed positions jittered by N(0, `--rollout_noise`) in action
 units (metres for the caregiving TCP); h_phi is fitted on the steps (for
-`--policy.guidance.guard_each_step=true`). Keep those seeds apart from the episodes you evaluate on.
+`--policy.guidance.replan_on_predicted_force` and `guard_each_step`). Keep those seeds apart from the
+episodes you evaluate on.
 
-Only the force head changes (or h_phi is added) (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
+Only the force head changes, or h_phi is added (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
 --policy.path=OUT` and PrefMem use OUT as they used CKPT. `benchmarks/bench_force_model.py` compares
 the two heads.
 """
@@ -78,15 +79,19 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _fit_on_rollouts(policy, args) -> dict:
-    from lerobot_ragdiff.bench.tasks import EVAL_N_ACTION_STEPS, make_env_config
+    from lerobot_ragdiff.bench.tasks import EVAL_N_ACTION_STEPS, make_env_config, parse_tasks
     from lerobot_ragdiff.evaluation import PolicyRunner, make_env
     from lerobot_ragdiff.force_fit import collect_step_pairs, fit_step_force_head
 
-    env_cfg = make_env_config(args.env_task)
+    tasks = parse_tasks(args.env_task)  # the bench's names: BedBathing or BedBathing-v0
+    if len(tasks) != 1:
+        raise ValueError(f"`--env.task` names one task to roll out in. Got {args.env_task!r}.")
+    task = tasks[0]
+    env_cfg = make_env_config(task)
     # The base's own actions (`dp`), executed as the benchmark executes them: what the guard will project.
     cfg = policy.config
     saved = cfg.sampler, cfg.n_action_steps
-    cfg.sampler, cfg.n_action_steps = "dp", EVAL_N_ACTION_STEPS.get(args.env_task, cfg.n_action_steps)
+    cfg.sampler, cfg.n_action_steps = "dp", EVAL_N_ACTION_STEPS.get(task, cfg.n_action_steps)
     policy.reset()
     env = make_env(env_cfg)
     try:
