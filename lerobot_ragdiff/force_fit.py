@@ -144,7 +144,7 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
                          f"got shape {tuple(action.shape)} for {len(frames[OBS_FORCE])} pairs.")
     if not torch.isfinite(action).all():
         raise ValueError("`action` holds NaN or infinite values.")
-    state = torch.cat([frames[OBS_STATE]] + ([frames[OBS_ENV_STATE]] if OBS_ENV_STATE in frames else []), dim=-1)
+    state = policy._state_features({k: v[:, None] for k, v in frames.items()}, step=0)
     inputs = (state, policy.stats.normalize(action, ACTION))
     target = frames[OBS_FORCE].reshape(-1)
     policy.config.step_force_model = True

@@ -287,15 +287,19 @@ class RagDiffPolicy(PreTrainedPolicy):
         pred = self.step_force_head(*inputs)
         return F.mse_loss(pred, batch[OBS_FORCE][:, nxt].detach().reshape(pred.shape))
 
+    def _step_force_fn(self, state: Tensor):
+        """h_phi as the replan check and the per-step guardrail use it: normalised actions (..., A) ->
+        predicted force in physical units (...), given normalised state features (..., F)."""
+        return lambda action: self.stats.unnormalize(
+            self.step_force_head(*self._step_force_inputs(state, action)).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+
     def _step_guard(self, action: Tensor, state: Tensor) -> Tensor:
         """The per-step guardrail (`guidance.guard_each_step`): each sample's normalised action (B, A)
         projected under its limit by h_phi, given the current normalised state features (B, F)."""
         out = action.clone()
         for i, limit in self._step_guard_limits:
             if i < len(action):
-                s = state[i : i + 1]
-                force = lambda a, s=s: self.stats.unnormalize(  # noqa: E731
-                    self.step_force_head(*self._step_force_inputs(s, a)).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+                force = self._step_force_fn(state[i : i + 1])
                 out[i : i + 1] = self._project_under_limit(force, action[i : i + 1], limit)
         return out
 
@@ -639,9 +643,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             if any(float(force[i].max()) > limit for i, limit in self._guiding_force_limits if i < len(force)):
                 return True
         if g.replan_on_predicted_force:
-            state, planned = self._state_features(self._queued_window()), self._queues[ACTION][0]
-            force = self.stats.unnormalize(
-                self.step_force_head(*self._step_force_inputs(state, planned)).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+            force = self._step_force_fn(self._state_features(self._queued_window()))(self._queues[ACTION][0])
             return any(float(force[i]) > limit for i, limit in self._guiding_force_limits if i < len(force))
         return False
 

@@ -480,8 +480,7 @@ def test_step_guard_projects_each_executed_action_under_the_limit(guarded):
         planned = policy._queues["action"][0].clone()
         action = policy.select_action(obs)
         state = policy._state_features(policy._queued_window())
-        force = lambda a: policy.stats.unnormalize(  # noqa: E731
-            policy.step_force_head(*policy._step_force_inputs(state, a)).unsqueeze(-1), "observation.force")
+        force = policy._step_force_fn(state)
     assert float(force(planned)) > 3.0  # the plan presses too hard: the check below is not vacuous
     if guarded:
         assert float(force(action)) <= 3.0 + 1e-3
