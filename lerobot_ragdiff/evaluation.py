@@ -5,6 +5,7 @@ It goes through the same LeRobot pieces as `lerobot-eval`: `preprocess_observati
 processors, the policy's saved pre/post-processors, `select_action`.
 """
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,9 +95,12 @@ class PolicyRunner:
 
 def run_episode(runner: PolicyRunner, env: gym.Env, seed: int, render: bool = False,
                 position_key: str = "agent_pos", max_steps: int | None = None,
-                noise_seed: int | None = None) -> EpisodeResult:
+                noise_seed: int | None = None,
+                act_hook: Callable[[dict, np.ndarray], np.ndarray] | None = None) -> EpisodeResult:
     """One episode; the env is reset with `seed` and the sampler's noise seeded with `noise_seed`
-    (default `seed`), so an episode is a function of its seeds."""
+    (default `seed`), so an episode is a function of its seeds. `act_hook(obs, action)`, if given,
+    returns the action to execute instead of the policy's (e.g. jittered to record the force's response
+    to the command, force_fit.collect_step_pairs)."""
     obs, info = env.reset(seed=seed)
     runner.policy.reset()
     torch.manual_seed(seed if noise_seed is None else noise_seed)
@@ -112,6 +116,8 @@ def run_episode(runner: PolicyRunner, env: gym.Env, seed: int, render: bool = Fa
         if memory is not None:
             updated_before = sum(bool(e.get("updated")) for e in memory.entries)
         action = runner.act(obs, task)
+        if act_hook is not None:
+            action = act_hook(obs, action)
         obs, _, terminated, truncated, info = env.step(action)
         step += 1
         done = terminated or truncated or (max_steps is not None and step >= max_steps)

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from lerobot.utils.constants import ACTION
 
+from .evaluation import run_episode
 from .modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
 
 
@@ -107,21 +108,19 @@ def collect_step_pairs(runner, env, seeds, noise_std: float, seed: int = 0, prog
     commanded = policy._position_dims(len(policy.config.force_position_dims))
     rng = np.random.default_rng(seed)
     rows = {OBS_STATE: [], OBS_ENV_STATE: [], "action": [], OBS_FORCE: []}
+
+    def jitter_and_record(obs: dict, action: np.ndarray) -> np.ndarray:
+        action = np.array(action, dtype=np.float64)
+        action[commanded] += rng.normal(0.0, noise_std, len(commanded))
+        rows[OBS_STATE].append(np.asarray(obs["agent_pos"], dtype=np.float64))
+        rows[OBS_ENV_STATE].append(np.asarray(obs.get("environment_state", np.zeros(0)), dtype=np.float64))
+        rows["action"].append(action)
+        return action.astype(np.float32)
+
     for episode_seed in tqdm(list(seeds), desc="rollouts for h_phi", unit="episode", disable=not progress):
-        obs, _ = env.reset(seed=int(episode_seed))
-        policy.reset()
-        torch.manual_seed(int(episode_seed))
-        task = getattr(env.unwrapped, "task_description", "") or ""
-        done = False
-        while not done:
-            action = np.array(runner.act(obs, task), dtype=np.float64)
-            action[commanded] += rng.normal(0.0, noise_std, len(commanded))
-            rows[OBS_STATE].append(np.asarray(obs["agent_pos"], dtype=np.float64))
-            rows[OBS_ENV_STATE].append(np.asarray(obs.get("environment_state", np.zeros(0)), dtype=np.float64))
-            rows["action"].append(action)
-            obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
-            rows[OBS_FORCE].append(np.asarray(obs["force"], dtype=np.float64).reshape(-1))
-            done = terminated or truncated
+        # The env's per-step `force` is the one its next observation carries.
+        result = run_episode(runner, env, int(episode_seed), act_hook=jitter_and_record)
+        rows[OBS_FORCE].extend(np.array([f], dtype=np.float64) for f in result.forces)
     return {k: np.stack(v) for k, v in rows.items()}
 
 
