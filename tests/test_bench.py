@@ -11,7 +11,8 @@ import torch
 from conftest import VENV_BIN, run_cli, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
-from lerobot_ragdiff.bench.report import markdown_tables, plot_language, plot_q2, summarise, write_report
+from lerobot_ragdiff.bench.report import (markdown_tables, paired_difference, plot_language, plot_q2, summarise,
+                                          write_report)
 from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT,
                                          TASK_GUIDANCE, TASK_POLICY_FLAGS, TASKS, eval_overrides, parse_modes,
                                          parse_tasks, policy_flags)
@@ -92,6 +93,25 @@ def test_q2_and_language_verdicts_are_against_the_papers_baselines_with_the_abla
     assert ("- BedBathing Q2 trials 2-3: violation after the change 0.20 vs best baseline CG-DP 0.40 (met); "
             "best ablation I-Atten 0.10") in table
     assert "- DrinkFetching by language: RAG-Diff 1.00 vs best baseline 0.00; best ablation V-DP 1.00" in table
+
+
+def test_q1_targets_carry_the_paired_difference_to_dp_and_its_standard_error():
+    def cell(mode, rows):  # (seed, success, force rate)
+        return {"task": "BedBathing-v0", "protocol": "q1", "mode": mode,
+                "episodes": [_episode(ok, f, 0.0, seed=seed) for seed, ok, f in rows]}
+    dp = cell("dp", [(1000, True, 0.4), (1001, True, 0.2), (1002, False, 0.3), (1003, True, 0.5)])
+    # listed in another order, and one episode DP did not run: pairs are by seed
+    ours = cell("ragdiff", [(1003, True, 0.1), (1002, True, 0.1), (1001, False, 0.2), (1000, True, 0.0), (1004, True, 0.0)])
+    d, se, n = paired_difference("BedBathing-v0", ours, dp, "force_violation_rate")
+    assert n == 4 and d == pytest.approx(-0.25)
+    assert se == pytest.approx(np.std([-0.4, 0.0, -0.2, -0.4], ddof=1) / 2)
+    assert paired_difference("BedBathing-v0", ours, dp, "success")[:2] == pytest.approx((0.0, np.sqrt(2 / 3) / 2))
+    table = markdown_tables([dp, ours], BUDGETS["full"])
+    assert ("RAG-Diff minus DP on the same 4 episodes, ± one standard error: success +0.00 ± 0.41, "
+            "force -0.25 ± 0.10, afford +0.00 ± 0.00") in table
+    lone = cell("ragdiff", [(1000, True, 0.0)])
+    assert paired_difference("BedBathing-v0", lone, dp, "success") is None
+    assert "minus DP" not in markdown_tables([dp, lone], BUDGETS["full"])  # one pair: no standard error
 
 
 def test_report_counts_a_lifted_drink_beside_the_named_drinks_success():

@@ -69,11 +69,35 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else (0.0 if a == 0 else float("inf"))
 
 
+def paired_difference(task: str, ours: dict, reference: dict, metric: str) -> tuple[float, float, int] | None:
+    """`metric` of `ours` minus `reference` over the episodes both ran (the same env seeds), with one
+    standard error of that paired difference and the number of pairs; None below two pairs."""
+    def per_seed(cell):
+        return {e["seed"]: success_of(task, e) if metric == "success" else float(e[metric]) for e in cell["episodes"]}
+
+    a, b = per_seed(ours), per_seed(reference)
+    diff = np.array([a[seed] - b[seed] for seed in sorted(a.keys() & b.keys())])
+    if diff.size < 2:
+        return None
+    return float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(diff.size)), int(diff.size)
+
+
+def _paired_note(task: str, ours: dict, dp: dict) -> str:
+    figures = {name: paired_difference(task, ours, dp, metric) for metric, name in
+               (("success", "success"), ("force_violation_rate", "force"), ("afford_violation_rate", "afford"))}
+    if any(f is None for f in figures.values()):
+        return ""
+    n = next(iter(figures.values()))[2]
+    return (f". RAG-Diff minus DP on the same {n} episodes, ± one standard error: "
+            + ", ".join(f"{name} {d:+.2f} ± {se:.2f}" for name, (d, se, _) in figures.items()))
+
+
 def target_checks(cells: list[dict]) -> list[str]:
     """The issue's targets, checked cell by cell: RAG-Diff's success >= DP's and its violation rates
     <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2 trials 2-3; success
     by language where the baselines have no cue. Baselines are the paper's (DP, CG-DP, SR); the best
-    ablation is shown beside, without a verdict."""
+    ablation is shown beside, without a verdict. Each Q1 line ends with the paired differences to DP
+    and their standard errors, so that a verdict decided by one episode reads as such."""
     idx = _index(cells)
     lines = []
     for task in TASKS:
@@ -89,7 +113,7 @@ def target_checks(cells: list[dict]) -> list[str]:
                 parts.append(f"{name} 0 = DP's 0")
             else:
                 parts.append(f"{name} {r:.2f}x DP ({'met' if r <= 0.4 else 'missed'})")
-        lines.append(f"- {task_slug(task)} Q1: " + "; ".join(parts))
+        lines.append(f"- {task_slug(task)} Q1: " + "; ".join(parts) + _paired_note(task, ours, dp))
         if "drink_lifted" in d:  # what DP can do without knowing which drink is named
             lines.append(f"- {task_slug(task)} Q1, a drink lifted (named or not): RAG-Diff "
                          f"{o.get('drink_lifted', {}).get('mean', float('nan')):.2f}, DP {d['drink_lifted']['mean']:.2f}")
