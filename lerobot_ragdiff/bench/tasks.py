@@ -96,6 +96,7 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 0.70 / 0.14; refitted with the offset normalised, 0.75 / 0.14 at 8 and 0.75 / 0.13 at 12. Only the
     # guardrail reads these two. Replanning also where h_phi predicts the next action to press over the
     # limit (replan_on_predicted_force): RAG-Diff 0.72 / 0.22 -> 0.71 / 0.12, the guardrail 0.70 / 0.09.
+    # With those, attn_scale 0.3 still cost success: 0.55 / 0.13 / 0.02 against 0.71 / 0.12 / 0.03 at 0.
     "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
                       "value_term_weights": {"force": 0.1}, "replan_on_force": True,
                       "replan_on_predicted_force": True, "guard_each_step": True, "guard_iters": 12},
