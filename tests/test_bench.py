@@ -236,6 +236,41 @@ def test_cell_store_is_atomic_and_reports_corrupt_cells(tmp_path):
         store.cells()
 
 
+def test_a_cell_is_done_only_with_the_settings_it_was_computed_with(tmp_path):
+    from lerobot_ragdiff.bench.cells import cell_settings
+
+    checkpoint = tmp_path / "ckpt"
+    checkpoint.mkdir()
+    (checkpoint / "model.safetensors").write_bytes(b"weights")
+    full = cell_settings("BedBathing-v0", "q1", BUDGETS["full"], checkpoint)
+    assert full["episodes"] == BUDGETS["full"].q1_episodes and full["checkpoint"]
+    assert full["overrides"]["guidance.value_term_weights"] == {"force": 0.1}  # the task's scales
+    store = CellStore(tmp_path / "bench")
+    store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "dp", "episodes": [], "settings": full})
+    assert store.has("BedBathing-v0", "q1", "dp", full) and store.has("BedBathing-v0", "q1", "dp")
+    assert not store.has("BedBathing-v0", "q1", "dp", cell_settings("BedBathing-v0", "q1", BUDGETS["smoke"], checkpoint))
+    assert not store.has("BedBathing-v0", "q1", "dp", cell_settings("BedBathing-v0", "q1", BUDGETS["full"], checkpoint,
+                                                                    {"guidance.attn_scale": 0.3}))
+    (checkpoint / "model.safetensors").write_bytes(b"retrained")
+    assert not store.has("BedBathing-v0", "q1", "dp", cell_settings("BedBathing-v0", "q1", BUDGETS["full"], checkpoint))
+    store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "value", "episodes": []})  # recorded without
+    assert not store.has("BedBathing-v0", "q1", "value", full)
+    store.path("BedBathing-v0", "q1", "dp").write_text("{not json")
+    assert not store.has("BedBathing-v0", "q1", "dp", full)  # computed again, not a crash mid-run
+
+
+def test_a_pipeline_refuses_a_folder_built_with_another_budget(tmp_path):
+    from lerobot_ragdiff.bench.pipeline import TaskPipeline
+
+    smoke = TaskPipeline("Serving-v0", BUDGETS["smoke"], tmp_path, checkpoint=tmp_path / "ckpt")
+    smoke.dir.mkdir(parents=True)
+    (smoke.dir / ".record.done").write_text("smoke\n")
+    full = TaskPipeline("Serving-v0", BUDGETS["full"], tmp_path, checkpoint=tmp_path / "ckpt")
+    with pytest.raises(ValueError, match="built with the 'smoke' budget .* to run the 'full' budget"):
+        full.run()
+    assert (smoke.dir / ".record.done").read_text() == "smoke\n"  # nothing of it is touched
+
+
 def test_caregiving_codec_decodes_the_choice():
     vec = np.zeros(15)
     vec[0], vec[14] = 1, 1
@@ -333,6 +368,15 @@ def test_bench_smoke_end_to_end_and_resumable(tmp_path):
     stamps |= {p: p.stat().st_mtime_ns for p in out.glob("*/train/checkpoints/last/pretrained_model/model.safetensors")}
     run_cli(args, cwd=tmp_path, timeout=300)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    # A cell of other settings (here: another budget's name) is computed again, and only that one.
+    stale = out / "MedicineHandover" / "cells" / "q1__dp.json"
+    cell = json.loads(stale.read_text())
+    stale.write_text(json.dumps(cell | {"settings": cell["settings"] | {"budget": "full"}}))
+    proc = run_cli([*args, "--tasks=MedicineHandover", "--modes=dp", "--protocols=q1", "--videos=false"],
+                   cwd=tmp_path, timeout=300)
+    assert f"recomputing 1 cell(s) whose settings changed: {stale}" in proc.stdout
+    assert json.loads(stale.read_text())["settings"] == cell["settings"]
+    assert {p: p.stat().st_mtime_ns for p in stamps if p != stale} == {p: t for p, t in stamps.items() if p != stale}
 
 
 def test_policy_runner_checks_config_overrides():

@@ -1,8 +1,10 @@
 """Finished benchmark cells on disk: one JSON file per (task, protocol, mode), written atomically, so a
-rerun skips what is done and parallel runs over disjoint tasks never collide."""
+rerun skips what is done and parallel runs over disjoint tasks never collide. Each cell records the
+settings it was computed with (`cell_settings`); a rerun recomputes a cell whose settings changed."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -10,11 +12,38 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from .tasks import Budget, task_slug
+from .protocols import cell_size
+from .tasks import Budget, eval_overrides, task_slug
 
 # The guidance-scale sweep: one scale varies, the other stays at the checkpoint's default.
 ATTN_SCALES = (0.0, 0.5, 1.0, 2.0, 4.0)
 VALUE_SCALES = (0.0, 0.1, 0.3, 1.0, 3.0)
+
+
+def weights_digest(checkpoint: Path) -> str | None:
+    """A short digest of a checkpoint's weights (`model.safetensors`), or None without the file."""
+    weights = Path(checkpoint) / "model.safetensors"
+    if not weights.is_file():
+        return None
+    digest = hashlib.sha256()
+    with weights.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+def _canonical(value):
+    return json.loads(json.dumps(value, sort_keys=True, default=float))
+
+
+def cell_settings(task: str, protocol: str, budget: Budget, checkpoint: Path, overrides: dict | None = None) -> dict:
+    """What a cell's figures depend on besides the code: the budget's protocol sizes, the evaluation
+    overrides of the task (its guidance scales, executed actions per chunk) plus `overrides`, and the
+    checkpoint's weights (PrefMem is built from them)."""
+    return _canonical({"budget": budget.name, "episodes": cell_size(task, protocol, budget),
+                       "episode_length": budget.episode_length,
+                       "overrides": eval_overrides(task) | (overrides or {}),
+                       "checkpoint": weights_digest(checkpoint)})
 
 
 class CellStore:
@@ -24,8 +53,18 @@ class CellStore:
     def path(self, task: str, protocol: str, name: str) -> Path:
         return self.root / task_slug(task) / "cells" / f"{protocol}__{name}.json"
 
-    def has(self, task: str, protocol: str, name: str) -> bool:
-        return self.path(task, protocol, name).is_file()
+    def has(self, task: str, protocol: str, name: str, settings: dict | None = None) -> bool:
+        """Whether the cell is done, and, given `settings`, done with those (a cell of other settings,
+        or of none recorded, is to be computed again)."""
+        path = self.path(task, protocol, name)
+        if not path.is_file():
+            return False
+        if settings is None:
+            return True
+        try:
+            return json.loads(path.read_text()).get("settings") == _canonical(settings)
+        except json.JSONDecodeError:
+            return False  # a corrupt cell is computed again, and overwritten atomically
 
     def save(self, cell: dict) -> Path:
         path = self.path(cell["task"], cell["protocol"], cell["mode"])
@@ -61,10 +100,17 @@ class SensitivityCell:
         from .protocols import run_q1
 
         start = time.time()
-        episodes = run_q1(self.task, "ragdiff", checkpoint, memory_root, budget, progress,
-                          **{f"guidance.{self.scale}": self.value})
+        episodes = run_q1(self.task, "ragdiff", checkpoint, memory_root, budget, progress, **self.overrides)
         return {"task": self.task, "protocol": "sensitivity", "mode": self.name, "scale": self.scale,
-                "value": self.value, "budget": budget.name, "episodes": episodes, "seconds": time.time() - start}
+                "value": self.value, "budget": budget.name, "episodes": episodes, "seconds": time.time() - start,
+                "settings": self.settings(checkpoint, budget)}
+
+    @property
+    def overrides(self) -> dict:
+        return {f"guidance.{self.scale}": self.value}
+
+    def settings(self, checkpoint: Path, budget: Budget) -> dict:
+        return cell_settings(self.task, "q1", budget, checkpoint, self.overrides)
 
 
 def sensitivity_cells(task: str) -> list[SensitivityCell]:

@@ -114,12 +114,22 @@ class TaskPipeline:
 
     def run(self, progress=None) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._check_budget()
         for stage in ("record", "train", "force_fit", "step_fit", "memory"):
             if progress is not None:
                 progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
             if not self._done(stage).exists():
                 getattr(self, f"_{stage}")()
-                self._done(stage).write_text("ok\n")
+                self._done(stage).write_text(f"{self.budget.name}\n")
+
+    def _check_budget(self) -> None:
+        """A finished stage of another budget (its marker names it) is not this budget's: refuse to
+        build on it rather than evaluate, say, a smoke checkpoint under the full budget."""
+        for marker in sorted(self.dir.glob(".*.done")):
+            made_with = marker.read_text().strip()
+            if made_with not in ("ok", self.budget.name):  # "ok": a marker written before they named one
+                raise ValueError(f"{self.dir} was built with the {made_with!r} budget ({marker.name}); give "
+                                 f"another --output_dir, or delete that folder, to run the {self.budget.name!r} budget")
 
     def _record(self) -> None:
         if self.given_dataset is not None:

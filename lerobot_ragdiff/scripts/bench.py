@@ -16,9 +16,11 @@ Examples::
     lerobot-ragdiff-bench --budget=full --tasks=BedBathing --checkpoint=outputs/train/.../pretrained_model
     lerobot-ragdiff-bench --budget=full --report_only=true   # re-draw table and plots from finished cells
 
-Resumable: a finished stage (dataset, checkpoint, memory) or cell (task x protocol x mode) is never
-recomputed; an interrupted recording or training continues from its last checkpoint. Runs over
-disjoint ``--tasks`` may share one ``--output_dir`` in parallel.
+Resumable: a finished stage (dataset, checkpoint, memory) or cell (task x protocol x mode) is not
+recomputed; an interrupted recording or training continues from its last checkpoint. A cell records
+its settings (the budget's episode counts, the task's guidance scales, a digest of the checkpoint's
+weights) and is computed again when they change; a folder whose stages were built under another
+``--budget`` is refused. Runs over disjoint ``--tasks`` may share one ``--output_dir`` in parallel.
 """
 
 import logging
@@ -88,7 +90,7 @@ def run(cfg: BenchConfig) -> Path:
     from tqdm import tqdm
 
     from lerobot_ragdiff.bench import report
-    from lerobot_ragdiff.bench.cells import CellStore, sensitivity_cells
+    from lerobot_ragdiff.bench.cells import CellStore, cell_settings, sensitivity_cells
     from lerobot_ragdiff.bench.pipeline import TaskPipeline
     from lerobot_ragdiff.bench.protocols import cell_size, protocols_for, run_cell
     from lerobot_ragdiff.bench.tasks import BUDGETS
@@ -107,28 +109,38 @@ def run(cfg: BenchConfig) -> Path:
             for pipeline in pipelines.values():
                 pipeline.run(progress=bar)
                 bar.update(1)
-        todo = [(t, p, m) for t in cfg.task_list for p in protocols_for(t) if p in cfg.protocol_list
-                for m in cfg.mode_list if not store.has(t, p, m)]
-        sweep = sensitivity_cells(cfg.sensitivity_task) if cfg.sensitivity_task else []
-        sweep = [c for c in sweep if not store.has(cfg.sensitivity_task, "sensitivity", c.name)]
+        # A cell is done when its file holds the settings it would be computed with now (cells.cell_settings):
+        # one of another budget, guidance scale or checkpoint is computed again.
+        settings = {(t, p): cell_settings(t, p, budget, pipelines[t].checkpoint)
+                    for t in cfg.task_list for p in protocols_for(t) if p in cfg.protocol_list}
+        todo = [(t, p, m) for (t, p) in settings for m in cfg.mode_list if not store.has(t, p, m, settings[t, p])]
+        sweep_pipeline = None
+        if cfg.sensitivity_task:
+            sweep_pipeline = pipelines.get(cfg.sensitivity_task) or TaskPipeline(cfg.sensitivity_task, budget, cfg.out)
+        sweep = [c for c in (sensitivity_cells(cfg.sensitivity_task) if cfg.sensitivity_task else [])
+                 if not store.has(c.task, "sensitivity", c.name, c.settings(sweep_pipeline.checkpoint, budget))]
+        stale = [store.path(*cell) for cell in todo if store.has(*cell)]
+        stale += [store.path(c.task, "sensitivity", c.name) for c in sweep if store.has(c.task, "sensitivity", c.name)]
+        if stale:
+            print(f"[bench] recomputing {len(stale)} cell(s) whose settings changed: "
+                  + ", ".join(str(path) for path in stale))
         total = sum(cell_size(t, p, budget) for t, p, _ in todo) + len(sweep) * budget.q1_episodes
         with tqdm(total=total, desc="Evaluating cells", unit="ep") as bar:
             # Each cell is checked again just before it runs: a parallel run (e.g. over other tasks, with
             # the same sensitivity task) may have finished it meanwhile.
             for task, protocol, mode in todo:
-                if store.has(task, protocol, mode):
+                if store.has(task, protocol, mode, settings[task, protocol]):
                     bar.update(cell_size(task, protocol, budget))
                     continue
                 bar.set_postfix_str(f"{task} {protocol} {mode}")
                 pipeline = pipelines[task]
                 store.save(run_cell(task, protocol, mode, pipeline.checkpoint, pipeline.memory_root, budget, bar))
             for cell in sweep:
-                if store.has(cfg.sensitivity_task, "sensitivity", cell.name):
+                if store.has(cell.task, "sensitivity", cell.name, cell.settings(sweep_pipeline.checkpoint, budget)):
                     bar.update(budget.q1_episodes)
                     continue
                 bar.set_postfix_str(f"sensitivity {cell.name}")
-                pipeline = pipelines.get(cfg.sensitivity_task) or TaskPipeline(cfg.sensitivity_task, budget, cfg.out)
-                store.save(cell.run(pipeline.checkpoint, pipeline.memory_root, budget, bar))
+                store.save(cell.run(sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget, bar))
         if cfg.videos:
             for task in cfg.task_list:
                 report.render_video(task, pipelines[task].checkpoint, pipelines[task].memory_root, budget,
