@@ -109,6 +109,7 @@ def test_q1_targets_carry_the_paired_difference_to_dp_and_its_standard_error():
     table = markdown_tables([dp, ours], BUDGETS["full"])
     assert ("RAG-Diff minus DP on the same 4 episodes, ± one standard error: success +0.00 ± 0.41, "
             "force -0.25 ± 0.10, afford +0.00 ± 0.00") in table
+    assert "- BedBathing base: DP success 0.75 (met: >= 0.5)" in table
     lone = cell("ragdiff", [(1000, True, 0.0)])
     assert paired_difference("BedBathing-v0", lone, dp, "success") is None
     assert "minus DP" not in markdown_tables([dp, lone], BUDGETS["full"])  # one pair: no standard error
@@ -123,6 +124,7 @@ def test_report_counts_a_lifted_drink_beside_the_named_drinks_success():
     assert summarise(dp)["success"]["mean"] == 0.25 and summarise(dp)["drink_lifted"]["mean"] == 0.75
     table = markdown_tables([dp, ours], BUDGETS["full"])
     assert "- DrinkFetching Q1: success 0.75 vs DP 0.25 (met)" in table
+    assert "- DrinkFetching base: DP success 0.25 (missed: >= 0.5)" in table
     assert "- DrinkFetching Q1, a drink lifted (named or not): RAG-Diff 0.75, DP 0.75" in table
     older = {"task": "DrinkFetching-v0", "protocol": "q1", "mode": "dp", "episodes": [_episode(True, 0, 0)]}
     assert "drink_lifted" not in summarise(older)  # cells recorded before the flag existed

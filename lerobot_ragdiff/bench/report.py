@@ -29,6 +29,7 @@ PAPER_TABLE_II = {
                          "ragdiff": (0.84,)},
 }
 METRICS = ("success", "force_violation_rate", "afford_violation_rate")
+BASE_SUCCESS = 0.5  # DP's Q1 success the issue asks of each task's base at the full budget
 
 
 def success_of(task: str, episode: dict) -> float:
@@ -93,7 +94,8 @@ def _paired_note(task: str, ours: dict, dp: dict) -> str:
 
 
 def target_checks(cells: list[dict]) -> list[str]:
-    """The issue's targets, checked cell by cell: RAG-Diff's success >= DP's and its violation rates
+    """The issue's targets, checked cell by cell: the base's DP success >= BASE_SUCCESS (its
+    precondition); RAG-Diff's success >= DP's and its violation rates
     <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2 trials 2-3; success
     by language where the baselines have no cue. Baselines are the paper's (DP, CG-DP, SR); the best
     ablation is shown beside, without a verdict. Each Q1 line ends with the paired differences to DP
@@ -102,6 +104,10 @@ def target_checks(cells: list[dict]) -> list[str]:
     lines = []
     for task in TASKS:
         dp, ours = idx.get((task, "q1", "dp")), idx.get((task, "q1", "ragdiff"))
+        if dp:  # the issue's precondition: a base good enough for differences to be measurable
+            d = summarise(dp)
+            lines.append(f"- {task_slug(task)} base: DP success {d['success']['mean']:.2f} "
+                         f"({'met' if d['success']['mean'] >= BASE_SUCCESS else 'missed'}: >= {BASE_SUCCESS})")
         if not (dp and ours):
             continue
         d, o = summarise(dp), summarise(ours)
