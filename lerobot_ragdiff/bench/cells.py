@@ -99,11 +99,11 @@ class SensitivityCell:
     def run(self, checkpoint: Path, memory_root: Path, budget: Budget, progress=None) -> dict:
         from .protocols import run_q1
 
-        start = time.time()
+        settings, start = self.settings(checkpoint, budget), time.time()
         episodes = run_q1(self.task, "ragdiff", checkpoint, memory_root, budget, progress, **self.overrides)
         return {"task": self.task, "protocol": "sensitivity", "mode": self.name, "scale": self.scale,
                 "value": self.value, "budget": budget.name, "episodes": episodes, "seconds": time.time() - start,
-                "settings": self.settings(checkpoint, budget)}
+                "settings": settings}
 
     @property
     def overrides(self) -> dict:

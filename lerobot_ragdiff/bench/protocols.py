@@ -189,9 +189,9 @@ def cell_size(task: str, protocol: str, budget: Budget) -> int:
 
 def run_cell(task: str, protocol: str, mode: str, checkpoint: Path, memory_root: Path, budget: Budget,
              progress=None) -> dict:
-    from .cells import cell_settings
+    from .cells import cell_settings  # cells reads cell_size from here
 
-    start = time.time()
+    settings, start = cell_settings(task, protocol, budget, checkpoint), time.time()
     episodes = RUNNERS[protocol](task, mode, checkpoint, memory_root, budget, progress)
     return {"task": task, "protocol": protocol, "mode": mode, "budget": budget.name, "episodes": episodes,
-            "seconds": time.time() - start, "settings": cell_settings(task, protocol, budget, checkpoint)}
+            "seconds": time.time() - start, "settings": settings}
