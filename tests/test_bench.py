@@ -240,25 +240,37 @@ def test_cell_store_is_atomic_and_reports_corrupt_cells(tmp_path):
 
 def test_a_cell_is_done_only_with_the_settings_it_was_computed_with(tmp_path):
     from lerobot_ragdiff.bench.cells import cell_settings
+    from lerobot_ragdiff.memory.store import PrefMem
 
-    checkpoint = tmp_path / "ckpt"
+    checkpoint, memory = tmp_path / "ckpt", tmp_path / "prefmem"
     checkpoint.mkdir()
     (checkpoint / "model.safetensors").write_bytes(b"weights")
-    full = cell_settings("BedBathing-v0", "q1", BUDGETS["full"], checkpoint)
-    assert full["episodes"] == BUDGETS["full"].q1_episodes and full["checkpoint"]
+    snippets = {"action": np.zeros((2, 4, 3), np.float32)}
+    PrefMem(np.ones((2, 3), np.float32), snippets, [{}, {}], {"encoder": "policy"}).save(memory)
+
+    def settings(mode="dp", budget="full", **overrides):
+        return cell_settings("BedBathing-v0", "q1", mode, BUDGETS[budget], checkpoint, memory, overrides)
+
+    full = settings()
+    assert full["episodes"] == BUDGETS["full"].q1_episodes and full["checkpoint"] and "memory" not in full
     assert full["overrides"]["guidance.value_term_weights"] == {"force": 0.1}  # the task's scales
     store = CellStore(tmp_path / "bench")
     store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "dp", "episodes": [], "settings": full})
     assert store.has("BedBathing-v0", "q1", "dp", full) and store.has("BedBathing-v0", "q1", "dp")
-    assert not store.has("BedBathing-v0", "q1", "dp", cell_settings("BedBathing-v0", "q1", BUDGETS["smoke"], checkpoint))
-    assert not store.has("BedBathing-v0", "q1", "dp", cell_settings("BedBathing-v0", "q1", BUDGETS["full"], checkpoint,
-                                                                    {"guidance.attn_scale": 0.3}))
+    assert not store.has("BedBathing-v0", "q1", "dp", settings(budget="smoke"))
+    assert not store.has("BedBathing-v0", "q1", "dp", settings(**{"guidance.attn_scale": 0.3}))
+    # a memory mode's cell depends on PrefMem's content too; DP's does not
+    with_memory = settings("ragdiff")
+    store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "ragdiff", "episodes": [], "settings": with_memory})
+    PrefMem(np.zeros((2, 3), np.float32), snippets, [{}, {}], {"encoder": "policy"}).save(memory)  # rebuilt
+    assert with_memory["memory"] and not store.has("BedBathing-v0", "q1", "ragdiff", settings("ragdiff"))
+    assert store.has("BedBathing-v0", "q1", "dp", settings())
     (checkpoint / "model.safetensors").write_bytes(b"retrained")
-    assert not store.has("BedBathing-v0", "q1", "dp", cell_settings("BedBathing-v0", "q1", BUDGETS["full"], checkpoint))
+    assert not store.has("BedBathing-v0", "q1", "dp", settings())
     store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "value", "episodes": []})  # recorded without
-    assert not store.has("BedBathing-v0", "q1", "value", full)
+    assert not store.has("BedBathing-v0", "q1", "value", settings("value"))
     store.path("BedBathing-v0", "q1", "dp").write_text("{not json")
-    assert not store.has("BedBathing-v0", "q1", "dp", full)  # computed again, not a crash mid-run
+    assert not store.has("BedBathing-v0", "q1", "dp", settings())  # computed again, not a crash mid-run
 
 
 def test_a_pipeline_refuses_a_folder_built_with_another_budget(tmp_path):

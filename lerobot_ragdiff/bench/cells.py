@@ -4,6 +4,7 @@ settings it was computed with (`cell_settings`); a rerun recomputes a cell whose
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .protocols import cell_size
-from .tasks import Budget, eval_overrides, task_slug
+from .tasks import MEMORY_MODES, Budget, eval_overrides, task_slug
 
 # The guidance-scale sweep: one scale varies, the other stays at the checkpoint's default.
 ATTN_SCALES = (0.0, 0.5, 1.0, 2.0, 4.0)
@@ -25,8 +26,14 @@ def weights_digest(checkpoint: Path) -> str | None:
     weights = Path(checkpoint) / "model.safetensors"
     if not weights.is_file():
         return None
+    stat = weights.stat()  # a rewritten file is hashed again; every cell of one checkpoint reads it once
+    return _file_digest(str(weights.resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=64)
+def _file_digest(path: str, mtime_ns: int, size: int) -> str:
     digest = hashlib.sha256()
-    with weights.open("rb") as f:
+    with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()[:16]
@@ -36,14 +43,29 @@ def _canonical(value):
     return json.loads(json.dumps(value, sort_keys=True, default=float))
 
 
-def cell_settings(task: str, protocol: str, budget: Budget, checkpoint: Path, overrides: dict | None = None) -> dict:
+def memory_digest(memory_root: Path) -> str | None:
+    """The content checksum PrefMem's live index records in its manifest, or None without a memory."""
+    current = Path(memory_root) / "CURRENT"
+    if not current.is_file():
+        return None
+    manifest = current.parent / current.read_text().strip() / "manifest.json"
+    try:
+        return str(json.loads(manifest.read_text())["checksum"])[:16]
+    except (OSError, json.JSONDecodeError, KeyError):
+        return None  # a broken memory: the cell's own run reports it
+
+
+def cell_settings(task: str, protocol: str, mode: str, budget: Budget, checkpoint: Path,
+                  memory_root: Path | None = None, overrides: dict | None = None) -> dict:
     """What a cell's figures depend on besides the code: the budget's protocol sizes, the evaluation
-    overrides of the task (its guidance scales, executed actions per chunk) plus `overrides`, and the
-    checkpoint's weights (PrefMem is built from them)."""
-    return _canonical({"budget": budget.name, "episodes": cell_size(task, protocol, budget),
-                       "episode_length": budget.episode_length,
-                       "overrides": eval_overrides(task) | (overrides or {}),
-                       "checkpoint": weights_digest(checkpoint)})
+    overrides of the task (its guidance scales, executed actions per chunk) plus `overrides`, the
+    checkpoint's weights and, for the modes that read it, PrefMem's content."""
+    settings = {"budget": budget.name, "episodes": cell_size(task, protocol, budget),
+                "episode_length": budget.episode_length, "overrides": eval_overrides(task) | (overrides or {}),
+                "checkpoint": weights_digest(checkpoint)}
+    if mode in MEMORY_MODES:
+        settings["memory"] = memory_digest(memory_root) if memory_root is not None else None
+    return _canonical(settings)
 
 
 class CellStore:
@@ -99,7 +121,7 @@ class SensitivityCell:
     def run(self, checkpoint: Path, memory_root: Path, budget: Budget, progress=None) -> dict:
         from .protocols import run_q1
 
-        settings, start = self.settings(checkpoint, budget), time.time()
+        settings, start = self.settings(checkpoint, memory_root, budget), time.time()
         episodes = run_q1(self.task, "ragdiff", checkpoint, memory_root, budget, progress, **self.overrides)
         return {"task": self.task, "protocol": "sensitivity", "mode": self.name, "scale": self.scale,
                 "value": self.value, "budget": budget.name, "episodes": episodes, "seconds": time.time() - start,
@@ -109,8 +131,8 @@ class SensitivityCell:
     def overrides(self) -> dict:
         return {f"guidance.{self.scale}": self.value}
 
-    def settings(self, checkpoint: Path, budget: Budget) -> dict:
-        return cell_settings(self.task, "q1", budget, checkpoint, self.overrides)
+    def settings(self, checkpoint: Path, memory_root: Path, budget: Budget) -> dict:
+        return cell_settings(self.task, "q1", "ragdiff", budget, checkpoint, memory_root, self.overrides)
 
 
 def sensitivity_cells(task: str) -> list[SensitivityCell]:

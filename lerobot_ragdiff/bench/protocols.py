@@ -191,7 +191,7 @@ def run_cell(task: str, protocol: str, mode: str, checkpoint: Path, memory_root:
              progress=None) -> dict:
     from .cells import cell_settings  # cells reads cell_size from here
 
-    settings, start = cell_settings(task, protocol, budget, checkpoint), time.time()
+    settings, start = cell_settings(task, protocol, mode, budget, checkpoint, memory_root), time.time()
     episodes = RUNNERS[protocol](task, mode, checkpoint, memory_root, budget, progress)
     return {"task": task, "protocol": protocol, "mode": mode, "budget": budget.name, "episodes": episodes,
             "seconds": time.time() - start, "settings": settings}

@@ -19,7 +19,7 @@ Examples::
 Resumable: a finished stage (dataset, checkpoint, memory) or cell (task x protocol x mode) is not
 recomputed; an interrupted recording or training continues from its last checkpoint. A cell records
 its settings (the budget's episode counts, the task's guidance scales, a digest of the checkpoint's
-weights) and is computed again when they change; a folder whose stages were built under another
+weights, PrefMem's checksum for the memory modes) and is computed again when they change; a folder whose stages were built under another
 ``--budget`` is refused. Runs over disjoint ``--tasks`` may share one ``--output_dir`` in parallel.
 """
 
@@ -110,15 +110,16 @@ def run(cfg: BenchConfig) -> Path:
                 pipeline.run(progress=bar)
                 bar.update(1)
         # A cell is done when its file holds the settings it would be computed with now (cells.cell_settings):
-        # one of another budget, guidance scale or checkpoint is computed again.
-        settings = {(t, p): cell_settings(t, p, budget, pipelines[t].checkpoint)
-                    for t in cfg.task_list for p in protocols_for(t) if p in cfg.protocol_list}
-        todo = [(t, p, m) for (t, p) in settings for m in cfg.mode_list if not store.has(t, p, m, settings[t, p])]
+        # one of another budget, guidance scale, checkpoint or memory is computed again.
+        settings = {(t, p, m): cell_settings(t, p, m, budget, pipelines[t].checkpoint, pipelines[t].memory_root)
+                    for t in cfg.task_list for p in protocols_for(t) if p in cfg.protocol_list for m in cfg.mode_list}
+        todo = [cell for cell in settings if not store.has(*cell, settings[cell])]
         sweep_pipeline = None
         if cfg.sensitivity_task:
             sweep_pipeline = pipelines.get(cfg.sensitivity_task) or TaskPipeline(cfg.sensitivity_task, budget, cfg.out)
         sweep = [c for c in (sensitivity_cells(cfg.sensitivity_task) if cfg.sensitivity_task else [])
-                 if not store.has(c.task, "sensitivity", c.name, c.settings(sweep_pipeline.checkpoint, budget))]
+                 if not store.has(c.task, "sensitivity", c.name,
+                                  c.settings(sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget))]
         stale = [store.path(*cell) for cell in todo if store.has(*cell)]
         stale += [store.path(c.task, "sensitivity", c.name) for c in sweep if store.has(c.task, "sensitivity", c.name)]
         if stale:
@@ -129,14 +130,15 @@ def run(cfg: BenchConfig) -> Path:
             # Each cell is checked again just before it runs: a parallel run (e.g. over other tasks, with
             # the same sensitivity task) may have finished it meanwhile.
             for task, protocol, mode in todo:
-                if store.has(task, protocol, mode, settings[task, protocol]):
+                if store.has(task, protocol, mode, settings[task, protocol, mode]):
                     bar.update(cell_size(task, protocol, budget))
                     continue
                 bar.set_postfix_str(f"{task} {protocol} {mode}")
                 pipeline = pipelines[task]
                 store.save(run_cell(task, protocol, mode, pipeline.checkpoint, pipeline.memory_root, budget, bar))
             for cell in sweep:
-                if store.has(cell.task, "sensitivity", cell.name, cell.settings(sweep_pipeline.checkpoint, budget)):
+                if store.has(cell.task, "sensitivity", cell.name,
+                             cell.settings(sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget)):
                     bar.update(budget.q1_episodes)
                     continue
                 bar.set_postfix_str(f"sensitivity {cell.name}")
