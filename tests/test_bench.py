@@ -125,6 +125,7 @@ def test_report_counts_a_lifted_drink_beside_the_named_drinks_success():
     table = markdown_tables([dp, ours], BUDGETS["full"])
     assert "- DrinkFetching Q1: success 0.75 vs DP 0.25 (met)" in table
     assert "- DrinkFetching base: DP success 0.25 (missed: >= 0.5)" in table
+    assert "base: DP success" not in markdown_tables([dp, ours], BUDGETS["smoke"])  # no such target there
     assert "- DrinkFetching Q1, a drink lifted (named or not): RAG-Diff 0.75, DP 0.75" in table
     older = {"task": "DrinkFetching-v0", "protocol": "q1", "mode": "dp", "episodes": [_episode(True, 0, 0)]}
     assert "drink_lifted" not in summarise(older)  # cells recorded before the flag existed

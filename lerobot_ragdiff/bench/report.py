@@ -29,7 +29,6 @@ PAPER_TABLE_II = {
                          "ragdiff": (0.84,)},
 }
 METRICS = ("success", "force_violation_rate", "afford_violation_rate")
-BASE_SUCCESS = 0.5  # DP's Q1 success the issue asks of each task's base at the full budget
 
 
 def success_of(task: str, episode: dict) -> float:
@@ -93,10 +92,10 @@ def _paired_note(task: str, ours: dict, dp: dict) -> str:
             + ", ".join(f"{name} {d:+.2f} ± {se:.2f}" for name, (d, se, _) in figures.items()))
 
 
-def target_checks(cells: list[dict]) -> list[str]:
-    """The issue's targets, checked cell by cell: the base's DP success >= BASE_SUCCESS (its
-    precondition); RAG-Diff's success >= DP's and its violation rates
-    <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2 trials 2-3; success
+def target_checks(cells: list[dict], base_success: float | None = None) -> list[str]:
+    """The issue's targets, checked cell by cell: the base's DP success >= `base_success` (its
+    precondition, `Budget.base_success`; None: not checked); RAG-Diff's success >= DP's and its
+    violation rates <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2 trials 2-3; success
     by language where the baselines have no cue. Baselines are the paper's (DP, CG-DP, SR); the best
     ablation is shown beside, without a verdict. Each Q1 line ends with the paired differences to DP
     and their standard errors, so that a verdict decided by one episode reads as such."""
@@ -104,10 +103,10 @@ def target_checks(cells: list[dict]) -> list[str]:
     lines = []
     for task in TASKS:
         dp, ours = idx.get((task, "q1", "dp")), idx.get((task, "q1", "ragdiff"))
-        if dp:  # the issue's precondition: a base good enough for differences to be measurable
+        if dp and base_success is not None:  # a base good enough for differences to be measurable
             d = summarise(dp)
             lines.append(f"- {task_slug(task)} base: DP success {d['success']['mean']:.2f} "
-                         f"({'met' if d['success']['mean'] >= BASE_SUCCESS else 'missed'}: >= {BASE_SUCCESS})")
+                         f"({'met' if d['success']['mean'] >= base_success else 'missed'}: >= {base_success})")
         if not (dp and ours):
             continue
         d, o = summarise(dp), summarise(ours)
@@ -238,7 +237,7 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
     side = paper_side_by_side(cells)
     if side:
         lines += ["", "## Beside the paper's Table II (simulation)", "", side]
-    checks = target_checks(cells)
+    checks = target_checks(cells, budget.base_success)
     if checks:
         lines += ["", "## Targets", "", *checks]
     return "\n".join(lines).lstrip("\n") + "\n"  # a run without Q1 cells starts at its next section

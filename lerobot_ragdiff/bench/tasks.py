@@ -187,6 +187,8 @@ class Budget:
     step_fit_steps: int = 0
     task_demos: tuple[tuple[str, int], ...] = ()
     task_train_steps: tuple[tuple[str, int], ...] = ()
+    # DP's Q1 success each task's base should reach (the report checks it); None: not a target here.
+    base_success: float | None = None
 
     def demos_for(self, task: str) -> int:
         return dict(self.task_demos).get(task, self.demos)
@@ -209,7 +211,7 @@ BUDGETS = {
     # get 200 demos.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=20, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
-                   force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000,
+                   force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
                    task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),
