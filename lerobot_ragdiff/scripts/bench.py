@@ -19,8 +19,9 @@ Examples::
 Resumable: a finished stage (dataset, checkpoint, memory) or cell (task x protocol x mode) is not
 recomputed; an interrupted recording or training continues from its last checkpoint. A cell records
 its settings (the budget's episode counts, the task's guidance scales, a digest of the checkpoint's
-weights, PrefMem's checksum for the memory modes) and is computed again when they change; a folder whose stages were built under another
-``--budget`` is refused. Runs over disjoint ``--tasks`` may share one ``--output_dir`` in parallel.
+weights, PrefMem's checksum for the memory modes) and is computed again when they change; a folder
+whose stages were built under another ``--budget`` is refused. Runs over disjoint ``--tasks`` may
+share one ``--output_dir`` in parallel.
 """
 
 import logging
