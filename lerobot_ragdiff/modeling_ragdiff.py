@@ -165,7 +165,9 @@ class RagDiffPolicy(PreTrainedPolicy):
                 self._queues[ACTION].clear()  # a new statement: replan now, do not finish the old chunk
         if self._queues[ACTION] and self._guided_goal_reached(batch):
             self._queues[ACTION].clear()  # e.g. the drink is held: its goal would pull the rest of the chunk back
-        if self._queues[ACTION] and self._guiding_force_limit_exceeded(batch):
+        # h_phi's input this step, for the predicted-excess replan and the per-step guardrail alike.
+        state = self._state_features(self._queued_window()) if self.step_force_head is not None else None
+        if self._queues[ACTION] and self._guiding_force_limit_exceeded(batch, state):
             self._queues[ACTION].clear()  # the plan did not keep the limit: plan again from here
         if len(self._queues[ACTION]) == 0:
             if self._stated and self.config.sampler != "dp":
@@ -174,7 +176,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             self._queues[ACTION].extend(actions.transpose(0, 1))
         action = self._queues[ACTION].popleft()
         if self._step_guard_limits:
-            action = self._step_guard(action, self._state_features(self._queued_window()))
+            action = self._step_guard(action, state)
         return action
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
@@ -631,10 +633,10 @@ class RagDiffPolicy(PreTrainedPolicy):
         env_state = self._current(batch, OBS_ENV_STATE)
         return any(self._flag_set(env_state, i, dim) for i, dim in self._goals_until_done if i < env_state.shape[0])
 
-    def _guiding_force_limit_exceeded(self, batch: dict[str, Tensor]) -> bool:
+    def _guiding_force_limit_exceeded(self, batch: dict[str, Tensor], state: Tensor | None) -> bool:
         """Whether a sample's measured force is over the limit that guided its current chunk
-        (`guidance.replan_on_force`), or h_phi predicts that its next planned action will press over
-        it (`guidance.replan_on_predicted_force`)."""
+        (`guidance.replan_on_force`), or h_phi predicts, from the current normalised state features
+        `state` (B, F), that its next planned action will press over it (`guidance.replan_on_predicted_force`)."""
         g = self.config.guidance
         if not self._guiding_force_limits:
             return False
@@ -643,7 +645,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             if any(float(force[i].max()) > limit for i, limit in self._guiding_force_limits if i < len(force)):
                 return True
         if g.replan_on_predicted_force:
-            force = self._step_force_fn(self._state_features(self._queued_window()))(self._queues[ACTION][0])
+            force = self._step_force_fn(state)(self._queues[ACTION][0])
             return any(float(force[i]) > limit for i, limit in self._guiding_force_limits if i < len(force))
         return False
 
