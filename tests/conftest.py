@@ -1,5 +1,6 @@
 """Shared fixtures: offline settings and a tiny LeRobotDataset recorded from LeRobot's own gym_pusht."""
 
+import contextlib
 import json
 import os
 import signal
@@ -7,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import psutil
 import pytest
 
 from lerobot_ragdiff.smoke_data import record_gym_pusht
@@ -35,18 +37,46 @@ TINY_POLICY_FLAGS = [
 ]
 
 
+def _text(partial: bytes | str | None) -> str:
+    """What TimeoutExpired kept of a stream (bytes, even for a text-mode Popen)."""
+    if isinstance(partial, bytes):
+        return partial.decode(errors="replace")
+    return partial or ""
+
+
+def _kill_process_tree(popen: subprocess.Popen) -> None:
+    """SIGKILL the command, its process group and every descendant. torchrun starts its ranks in
+    sessions of their own, so killing the launcher's group alone leaves them running and holding the
+    output pipes open."""
+    try:
+        descendants = psutil.Process(popen.pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        descendants = []
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(popen.pid, signal.SIGKILL)
+    for proc in descendants:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            proc.kill()
+    psutil.wait_procs(descendants, timeout=10)
+
+
 def run_cli(args: list[str], cwd: Path, timeout: int = 600,
             extra_env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled", **(extra_env or {}))
-    # A session of its own, so a timeout kills the command's children too (torchrun's ranks would
-    # otherwise outlive their killed launcher).
+    # A session of its own, so a timeout can kill the command's process group with it.
     with subprocess.Popen(args, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                           start_new_session=True) as popen:
         try:
             stdout, stderr = popen.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
-            os.killpg(popen.pid, signal.SIGKILL)
-            stdout, stderr = popen.communicate()
+            _kill_process_tree(popen)
+            try:
+                stdout, stderr = popen.communicate(timeout=30)
+            except subprocess.TimeoutExpired as still_open:  # a process outside the tree holds a pipe
+                stdout, stderr = (_text(still_open.stdout), _text(still_open.stderr))
+                popen.stdout.close()
+                popen.stderr.close()
+                popen.wait()
             # Say where it hung: the tail of what the command printed before it was killed.
             raise AssertionError(f"{' '.join(args)} timed out after {timeout} s\n--- stdout ---\n{stdout[-6000:]}"
                                  f"\n--- stderr ---\n{stderr[-6000:]}") from None

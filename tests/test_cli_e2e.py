@@ -116,19 +116,28 @@ def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, p
 
 
 def test_a_timed_out_command_takes_its_children_with_it(tmp_path):
-    """run_cli kills the whole process group on a timeout: torchrun's ranks must not outlive it."""
+    """run_cli kills the whole process tree on a timeout, children in sessions of their own included
+    (torchrun starts its ranks so): none may outlive it, nor keep it waiting on its output pipes."""
     import time
 
-    pid_file = tmp_path / "child.pid"
+    pids = tmp_path / "children.pid"
+    start = time.monotonic()
     with pytest.raises(AssertionError, match="timed out after 2 s"):
-        run_cli(["bash", "-c", f"sleep 60 & echo $! > {pid_file}; wait"], cwd=tmp_path, timeout=2)
-    child = int(pid_file.read_text())
+        run_cli(["bash", "-c", f"echo started; sleep 60 & echo $! > {pids}; setsid sleep 60 & echo $! >> {pids}; wait"],
+                cwd=tmp_path, timeout=2)
+    assert time.monotonic() - start < 30
     deadline = time.time() + 5
-    while time.time() < deadline:
-        try:  # gone, or a zombie waiting for its new parent to reap it
-            if open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()[0] == "Z":
-                return
-        except FileNotFoundError:
-            return
+    alive = [int(pid) for pid in pids.read_text().split()]
+    assert len(alive) == 2
+    while alive and time.time() < deadline:
+        alive = [pid for pid in alive if _running(pid)]
         time.sleep(0.1)
-    pytest.fail(f"the command's child {child} outlived the timeout")
+    assert not alive, f"the command's children {alive} outlived the timeout"
+
+
+def _running(pid: int) -> bool:
+    """Not gone, nor a zombie waiting for its new parent to reap it."""
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
