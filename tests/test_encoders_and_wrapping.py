@@ -159,3 +159,29 @@ def test_wrapped_diffusion_base_supports_dp_sr_value_and_refuses_iatten(diffusio
     policy.config.sampler = "iatten"
     with pytest.raises(ValueError, match="I-Atten"):
         policy.reset() or policy.select_action(obs)
+
+
+def test_encoder_load_names_real_key_problems_only(tmp_path, caplog, capsys):
+    """A stale `position_ids` buffer (older checkpoints, the MiniLM wheel) loads quietly; a weight the model
+    does not have is named in one warning."""
+    from safetensors.torch import load_file, save_file
+    from transformers import BertConfig, BertModel
+
+    from lerobot_ragdiff.memory.encoders import load_pretrained_encoder
+
+    BertModel(BertConfig(vocab_size=40, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                         intermediate_size=64, max_position_embeddings=16)).save_pretrained(tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    weights["embeddings.position_ids"] = torch.arange(16).unsqueeze(0)
+    save_file(weights, tmp_path / "model.safetensors", metadata={"format": "pt"})
+    with caplog.at_level("WARNING"):
+        model = load_pretrained_encoder(str(tmp_path))
+    assert not model.training
+    assert "LOAD REPORT" not in capsys.readouterr().err and not caplog.records
+
+    weights["pooler.extra.weight"] = torch.zeros(3)
+    save_file(weights, tmp_path / "model.safetensors", metadata={"format": "pt"})
+    with caplog.at_level("WARNING"):
+        load_pretrained_encoder(str(tmp_path))
+    assert [r.getMessage() for r in caplog.records] == [
+        f"Loading {tmp_path}: unexpected keys ['pooler.extra.weight']"]

@@ -10,6 +10,8 @@ Every key is L2-normalised.
 """
 
 import hashlib
+import logging
+import re
 
 import numpy as np
 import torch
@@ -20,6 +22,36 @@ from lerobot.utils.constants import OBS_IMAGES
 
 def l2_normalize(x: np.ndarray) -> np.ndarray:
     return (x / np.clip(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12, None)).astype(np.float32)
+
+
+logger = logging.getLogger(__name__)
+
+# Buffers that checkpoints of older transformers stored and newer ones rebuild (BERT's
+# `embeddings.position_ids`, as in the MiniLM wheel): not worth transformers' load report.
+_REBUILT_BUFFERS = re.compile(r"(^|\.)position_ids$")
+
+
+def load_pretrained_encoder(name_or_path: str, device: str = "cpu"):
+    """`AutoModel.from_pretrained`, in eval mode on `device`; its load report is replaced by one warning that
+    names the keys that were missing, unexpected (other than rebuilt buffers) or of another shape."""
+    from transformers import AutoModel
+    from transformers.utils import logging as hf_logging
+
+    verbosity = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()
+    try:
+        model, info = AutoModel.from_pretrained(name_or_path, output_loading_info=True)
+    finally:
+        hf_logging.set_verbosity(verbosity)
+    problems = {
+        "missing": sorted(info.get("missing_keys", ())),
+        "unexpected": sorted(k for k in info.get("unexpected_keys", ()) if not _REBUILT_BUFFERS.search(k)),
+        "mismatched": sorted(str(k) for k in info.get("mismatched_keys", ())),
+    }
+    if any(problems.values()):
+        logger.warning("Loading %s: %s", name_or_path,
+                       "; ".join(f"{kind} keys {keys}" for kind, keys in problems.items() if keys))
+    return model.eval().to(device)
 
 
 def _features(output) -> Tensor:
@@ -72,10 +104,10 @@ class HFImageTextEncoder:
     """CLIP / SigLIP image-text encoder from transformers."""
 
     def __init__(self, kind: str, name_or_path: str, camera_key: str | None = None, device: str = "cpu"):
-        from transformers import AutoImageProcessor, AutoModel, AutoTokenizer
+        from transformers import AutoImageProcessor, AutoTokenizer
 
         self.name = kind
-        self.model = AutoModel.from_pretrained(name_or_path).eval().to(device)
+        self.model = load_pretrained_encoder(name_or_path, device)
         self.image_processor = AutoImageProcessor.from_pretrained(name_or_path)
         self.tokenizer = AutoTokenizer.from_pretrained(name_or_path)
         self.device = device
@@ -118,9 +150,9 @@ class HFTextEncoder:
     """Sentence embeddings: a transformers encoder, mean-pooled over tokens."""
 
     def __init__(self, name_or_path: str, device: str = "cpu"):
-        from transformers import AutoModel, AutoTokenizer
+        from transformers import AutoTokenizer
 
-        self.model = AutoModel.from_pretrained(name_or_path).eval().to(device)
+        self.model = load_pretrained_encoder(name_or_path, device)
         self.tokenizer = AutoTokenizer.from_pretrained(name_or_path)
         self.device = device
         self.fingerprint = str(name_or_path)
