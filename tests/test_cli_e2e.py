@@ -125,7 +125,7 @@ def test_a_timed_out_command_takes_its_children_with_it(tmp_path):
     pids = tmp_path / "children.pid"
     start = time.monotonic()
     with pytest.raises(AssertionError, match="timed out after 2 s"):
-        run_cli(["bash", "-c", f"echo started; sleep 60 & echo $! > {pids}; setsid sleep 60 & echo $! >> {pids}; wait"],
+        run_cli(["bash", "-c", f"sleep 60 & echo $! > {pids}; setsid sleep 60 & echo $! >> {pids}; wait"],
                 cwd=tmp_path, timeout=2)
     assert time.monotonic() - start < 30
     deadline = time.time() + 5

@@ -19,16 +19,15 @@ from torch import Tensor
 
 from lerobot.utils.constants import OBS_IMAGES
 
-
-def l2_normalize(x: np.ndarray) -> np.ndarray:
-    return (x / np.clip(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12, None)).astype(np.float32)
-
-
 logger = logging.getLogger(__name__)
 
 # Buffers that checkpoints of older transformers stored and newer ones rebuild (BERT's
 # `embeddings.position_ids`, as in the MiniLM wheel): not worth transformers' load report.
 _REBUILT_BUFFERS = re.compile(r"(^|\.)position_ids$")
+
+
+def l2_normalize(x: np.ndarray) -> np.ndarray:
+    return (x / np.clip(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12, None)).astype(np.float32)
 
 
 def load_pretrained_encoder(name_or_path: str, device: str = "cpu"):
