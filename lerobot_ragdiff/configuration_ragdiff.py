@@ -283,6 +283,12 @@ class RagDiffConfig(DiffusionConfig):
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
             per mm of commanded height at 2e-4, 0.20 at 1e-3; the sponge is a 0.5 N/mm spring).
+        use_ema: Keep an exponential moving average of the base's weights during training (`update()`,
+            which `lerobot-train` calls after every optimiser step) and sample with it at inference, as
+            Chi et al.'s Diffusion Policy does. The auxiliary heads keep their trained weights.
+        ema_power: Warm-up of the EMA decay, 1 - (1 + step)^-power (Chi et al.: 0.75), so early
+            averages forget the random initialisation quickly.
+        ema_max_decay: Upper bound of that decay (Chi et al.: 0.9999).
     """
 
     # LeRobot's diffusion mapping leaves `observation.environment_state` un-normalised (no ENV entry);
@@ -327,6 +333,11 @@ class RagDiffConfig(DiffusionConfig):
     aux_hidden_dim: int = 256
     aux_loss_weight: float = 1.0
     aux_lr: float | None = None
+
+    # Exponential moving average of the base's weights, sampled from at inference.
+    use_ema: bool = False
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
 
     # Wrap a LeRobot `diffusion` (U-Net) checkpoint as the frozen base instead of the transformer.
     base_policy_path: str | None = None
@@ -373,6 +384,12 @@ class RagDiffConfig(DiffusionConfig):
         if self.aux_lr is not None and (isinstance(self.aux_lr, bool) or not (
                 isinstance(self.aux_lr, (int, float)) and 0 < self.aux_lr < float("inf"))):
             raise ValueError(f"`aux_lr` must be a positive, finite learning rate or None. Got {self.aux_lr!r}.")
+        if not (isinstance(self.ema_power, (int, float)) and not isinstance(self.ema_power, bool)
+                and 0 < self.ema_power < float("inf")):
+            raise ValueError(f"`ema_power` must be a positive, finite number. Got {self.ema_power!r}.")
+        if not (isinstance(self.ema_max_decay, (int, float)) and not isinstance(self.ema_max_decay, bool)
+                and 0 <= self.ema_max_decay < 1):
+            raise ValueError(f"`ema_max_decay` must be in [0, 1). Got {self.ema_max_decay!r}.")
         if self.force_model not in FORCE_MODELS:
             raise ValueError(f"`force_model` must be one of {FORCE_MODELS}. Got {self.force_model!r}.")
         dims = self.force_position_dims

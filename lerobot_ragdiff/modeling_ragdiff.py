@@ -29,6 +29,7 @@ from lerobot.utils.import_utils import require_package
 from .configuration_ragdiff import VALUE_TERMS, RagDiffConfig
 from .constraints import avoid_sdf, preference_cost
 from .heads import ConstraintClassifier, ContactForceModel, ForcePredictor, StepForceModel
+from .ema import WeightAverage
 from .memory.encoders import PolicyEncoder
 from .normalization import PolicyStatistics
 from .preference_codecs import decode_batch
@@ -66,6 +67,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         else:
             config.validate_features()
             self.model = RagDiffModel(config)
+        self.ema_model = WeightAverage(self.model, config.ema_power, config.ema_max_decay) if config.use_ema else None
         features = {**config.input_features, **config.output_features}
         self.stats = PolicyStatistics(features, config.normalization_mapping, dataset_stats)
         force_ft = config.input_features.get(OBS_FORCE)
@@ -94,6 +96,19 @@ class RagDiffPolicy(PreTrainedPolicy):
             return params
         return [{"params": [p for p in params if id(p) not in heads]},
                 {"params": [p for p in params if id(p) in heads], "lr": self.config.aux_lr}]
+
+    def update(self) -> None:
+        """Called by `lerobot-train` after every optimiser step: fold the new weights into the average."""
+        if self.ema_model is not None:
+            self.ema_model.update_parameters(self.model)
+
+    @property
+    def inference_model(self) -> nn.Module:
+        """The base that samples and tokenises at inference: the weight average in eval mode once it
+        holds an update (`use_ema`), else the trained weights (training, or no average kept)."""
+        if self.ema_model is None or self.training or int(self.ema_model.n_averaged) == 0:
+            return self.model
+        return self.ema_model.module
 
     def reset(self):
         """Clear observation and action queues and the episode's stated preferences. Call on `env.reset()`."""
@@ -141,9 +156,10 @@ class RagDiffPolicy(PreTrainedPolicy):
         """
         window = self._window(batch)
         tasks = batch.get("task")
-        context = self.model.context_tokens(window)  # once per chunk: retrieval key, CG and sampler share it
+        model = self.inference_model
+        context = model.context_tokens(window)  # once per chunk: retrieval key, CG and sampler share it
         guidance = self.chunk_guidance(window, tasks, context)
-        chunk = self.model.sample_chunk(window, guidance, self.config.sampler, noise=noise, context=context)
+        chunk = model.sample_chunk(window, guidance, self.config.sampler, noise=noise, context=context)
         self._last_chunk = chunk
         start = self.config.n_obs_steps - 1
         return chunk[:, start : start + self.config.n_action_steps]
@@ -412,7 +428,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                         img = img.movedim(-1, -3)
                 images.append(self.stats.normalize(img, key))
             window[OBS_IMAGES] = torch.stack(images, dim=2)
-        return self.model.context_tokens(window)
+        return self.inference_model.context_tokens(window)
 
     def prompt_tokens(self, snippet: dict[str, Tensor]) -> Tensor:
         """I-Atten prompt tokens P from retrieved snippets {key: (B, N, T, ...)}: the snippets' windows
@@ -421,7 +437,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         flat = {k: v.flatten(0, 1) for k, v in snippet.items()}
         obs_tokens = self.context_tokens_from_raw(flat)
         actions = self.stats.normalize(flat[ACTION].to(obs_tokens.device).float(), ACTION)
-        tokens = self.model.denoiser.snippet_tokens(obs_tokens, actions)
+        tokens = self.inference_model.denoiser.snippet_tokens(obs_tokens, actions)
         return tokens.reshape(b, n * tokens.shape[1], tokens.shape[2])
 
     def _position_dims(self, dim: int) -> list[int]:
@@ -533,7 +549,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             return ChunkGuidance()
         batch = window[OBS_STATE].shape[0]
         if context is None:
-            context = self.model.context_tokens(window)
+            context = self.inference_model.context_tokens(window)
         retrieval = self.retrieve(window, tasks, context)
         self.last_retrieval = retrieval
         preferences: list[Preference | None] = [None] * batch
@@ -702,7 +718,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             # samples an episode from the same noise: common random numbers).
             device = window[OBS_STATE].device
             with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-                self._last_chunk = self.model.sample_chunk(window, ChunkGuidance(), "dp")
+                self._last_chunk = self.inference_model.sample_chunk(window, ChunkGuidance(), "dp")
         actions = self.stats.unnormalize(self._last_chunk, ACTION)
         record = None
         for i in rows:

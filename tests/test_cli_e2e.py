@@ -18,7 +18,7 @@ def trained_checkpoint(pusht_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("train") / "run"
     run_cli([str(VENV_BIN / "lerobot-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
              *TINY_POLICY_FLAGS, *TRAIN_FLAGS, f"--output_dir={out}",
-             f"--policy.guidance.train_constraint={REGION_PREFERENCE}"], cwd=root.parent)
+             f"--policy.guidance.train_constraint={REGION_PREFERENCE}", "--policy.use_ema=true"], cwd=root.parent)
     return out / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -39,6 +39,11 @@ def test_lerobot_train_writes_a_loadable_checkpoint(trained_checkpoint):
     assert set(weights) == set(state)
     for key, value in weights.items():
         torch.testing.assert_close(state[key], value, rtol=0, atol=0)
+    # lerobot-train calls `update()` after each of its 4 optimiser steps: the average holds all of them,
+    # and is what samples once the policy is in eval mode.
+    assert int(policy.ema_model.n_averaged) == 4
+    assert policy.inference_model is policy.ema_model.module
+    assert any((weights[f"ema_model.module.{k}"] - v).abs().max() > 0 for k, v in policy.model.state_dict().items())
 
 
 @pytest.mark.slow

@@ -158,6 +158,66 @@ def test_save_load_round_trip(tmp_path):
     torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
+def test_weight_average_follows_diffusers_ema_schedule():
+    from diffusers.training_utils import EMAModel
+
+    from lerobot_ragdiff.ema import WeightAverage
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(), torch.nn.Linear(4, 2))
+    # Chi et al.'s settings of diffusers' EMAModel, the reference the schedule must match.
+    reference = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
+                         inv_gamma=1.0, power=0.75)
+    average = WeightAverage(net, power=0.75, max_decay=0.9999)
+    assert not any(p.requires_grad for p in average.parameters())
+    for _ in range(30):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        reference.step(net.parameters())
+        average.update_parameters(net)
+    for want, got, trained in zip(reference.shadow_params, average.module.parameters(), net.parameters(), strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+        assert (got - trained).abs().max() > 0.1  # an average, not a copy of the last weights
+
+
+def test_ema_policy_samples_with_the_average_in_eval_mode_and_saves_it(tmp_path):
+    config = make_config(use_ema=True)
+    policy = RagDiffPolicy(config).train()
+    optimised = {id(p) for group in [policy.get_optim_params()] for p in group}
+    assert not optimised & {id(p) for p in policy.ema_model.parameters()}
+    assert policy.inference_model is policy.model  # nothing averaged yet
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    batch = make_batch(config)
+    batch[ACT] = torch.randn(3, config.horizon, 3)
+    batch["action_is_pad"] = torch.zeros(3, config.horizon, dtype=torch.bool)
+    for _ in range(3):
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+    assert int(policy.ema_model.n_averaged) == 3
+    assert policy.inference_model is policy.model  # training mode: the trained weights
+    policy.eval()
+    assert policy.inference_model is policy.ema_model.module
+    window = make_batch(config)
+    torch.manual_seed(0)
+    averaged = policy.predict_action_chunk(window)
+    torch.manual_seed(0)
+    trained = policy.model.sample_chunk(policy._window(window), ChunkGuidance(), "dp")
+    start = config.n_obs_steps - 1
+    assert (averaged - trained[:, start : start + config.n_action_steps]).abs().max() > 1e-4
+
+    policy.save_pretrained(tmp_path)
+    loaded = RagDiffPolicy.from_pretrained(tmp_path).eval()
+    assert int(loaded.ema_model.n_averaged) == 3
+    for key, value in policy.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0, equal_nan=True)  # unset stats: NaN
+    torch.manual_seed(0)
+    torch.testing.assert_close(loaded.predict_action_chunk(window), averaged, rtol=0, atol=0)
+
+
 def test_prompt_training_uses_a_neighbour_of_another_episode_and_masks_the_rest():
     config = make_config(prompt_training=1.0)
     policy = RagDiffPolicy(config).train()
@@ -208,6 +268,9 @@ def test_prompt_training_uses_a_neighbour_of_another_episode_and_masks_the_rest(
         ({"prompt_training": 1.5}, "prompt_training"),
         ({"prompt_training": -0.1}, "prompt_training"),
         ({"obs_encoder_layers": -1}, "obs_encoder_layers"),
+        ({"ema_power": 0.0}, "ema_power"),
+        ({"ema_max_decay": 1.0}, "ema_max_decay"),
+        ({"ema_max_decay": float("nan")}, "ema_max_decay"),
     ],
 )
 def test_validation_names_the_bad_field(overrides, field):

@@ -71,7 +71,7 @@ class PolicyEncoder:
 
     def __init__(self, policy):
         self.policy = policy
-        tokenizer = policy.model.obs_tokenizer
+        tokenizer = policy.inference_model.obs_tokenizer  # the weights that tokenise at inference
         digest = hashlib.sha256()
         for key, value in sorted(tokenizer.state_dict().items()):
             digest.update(key.encode())
