@@ -285,7 +285,8 @@ class RagDiffConfig(DiffusionConfig):
             per mm of commanded height at 2e-4, 0.20 at 1e-3; the sponge is a 0.5 N/mm spring).
         use_ema: Keep an exponential moving average of the base's weights during training (`update()`,
             which `lerobot-train` calls after every optimiser step) and sample with it at inference, as
-            Chi et al.'s Diffusion Policy does. The auxiliary heads keep their trained weights.
+            Chi et al.'s Diffusion Policy does. The auxiliary heads keep their trained weights. Set to
+            false on a checkpoint trained with it, the policy samples with the trained weights instead.
         ema_power: Warm-up of the EMA decay, 1 - (1 + step)^-power (Chi et al.: 0.75), so early
             averages forget the random initialisation quickly.
         ema_max_decay: Upper bound of that decay (Chi et al.: 0.9999).

@@ -105,8 +105,10 @@ class RagDiffPolicy(PreTrainedPolicy):
     @property
     def inference_model(self) -> nn.Module:
         """The base that samples and tokenises at inference: the weight average in eval mode once it
-        holds an update (`use_ema`), else the trained weights (training, or no average kept)."""
-        if self.ema_model is None or self.training or int(self.ema_model.n_averaged) == 0:
+        holds an update (`use_ema`), else the trained weights (training, no average kept, or `use_ema`
+        set to false after loading, to evaluate a checkpoint's trained weights)."""
+        if (self.ema_model is None or not self.config.use_ema or self.training
+                or int(self.ema_model.n_averaged) == 0):
             return self.model
         return self.ema_model.module
 

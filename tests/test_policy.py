@@ -201,6 +201,9 @@ def test_ema_policy_samples_with_the_average_in_eval_mode_and_saves_it(tmp_path)
     assert policy.inference_model is policy.model  # training mode: the trained weights
     policy.eval()
     assert policy.inference_model is policy.ema_model.module
+    policy.config.use_ema = False  # a run-time override: evaluate the trained weights of the checkpoint
+    assert policy.inference_model is policy.model
+    policy.config.use_ema = True
     window = make_batch(config)
     torch.manual_seed(0)
     averaged = policy.predict_action_chunk(window)
