@@ -1,5 +1,7 @@
 """Exponential moving average of the base's weights, which Chi et al.'s Diffusion Policy samples with."""
 
+import copy
+
 import torch
 from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel
@@ -15,13 +17,15 @@ class WeightAverage(AveragedModel):
     """A frozen copy of a module whose weights follow the trained ones by `ema_decay`.
 
     torch's `AveragedModel` keeps the copy (`.module`) and the update count (`n_averaged`, a buffer) in
-    the state dict, so checkpoints and `--resume` carry the average with the weights.
+    the state dict, so checkpoints and `--resume` carry the average with the weights. `shared` objects
+    (the policy's config) are referenced by the copy, not copied: a run-time override of the config
+    (a sampler mode, a guidance scale) must reach the averaged model that samples.
     """
 
-    def __init__(self, model: nn.Module, power: float, max_decay: float):
+    def __init__(self, model: nn.Module, power: float, max_decay: float, shared: tuple = ()):
         def lerp_all(averaged: list[Tensor], current: list[Tensor], n_averaged: Tensor) -> None:
             decay = ema_decay(int(n_averaged), power, max_decay)
             torch._foreach_lerp_(averaged, current, 1.0 - decay)
 
         super().__init__(model, multi_avg_fn=lerp_all)
-        self.module.requires_grad_(False)
+        self.module = copy.deepcopy(model, memo={id(obj): obj for obj in shared}).requires_grad_(False)

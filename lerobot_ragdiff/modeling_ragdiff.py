@@ -67,7 +67,8 @@ class RagDiffPolicy(PreTrainedPolicy):
         else:
             config.validate_features()
             self.model = RagDiffModel(config)
-        self.ema_model = WeightAverage(self.model, config.ema_power, config.ema_max_decay) if config.use_ema else None
+        self.ema_model = (WeightAverage(self.model, config.ema_power, config.ema_max_decay, shared=(config,))
+                          if config.use_ema else None)
         features = {**config.input_features, **config.output_features}
         self.stats = PolicyStatistics(features, config.normalization_mapping, dataset_stats)
         force_ft = config.input_features.get(OBS_FORCE)

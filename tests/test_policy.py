@@ -201,6 +201,10 @@ def test_ema_policy_samples_with_the_average_in_eval_mode_and_saves_it(tmp_path)
     assert policy.inference_model is policy.model  # training mode: the trained weights
     policy.eval()
     assert policy.inference_model is policy.ema_model.module
+    # Run-time overrides of the config reach the averaged copy that samples (it shares the config).
+    assert policy.ema_model.module.config is policy.config
+    policy.config.guidance.attn_scale = 0.25
+    assert policy.inference_model.config.guidance.attn_scale == 0.25
     policy.config.use_ema = False  # a run-time override: evaluate the trained weights of the checkpoint
     assert policy.inference_model is policy.model
     policy.config.use_ema = True
