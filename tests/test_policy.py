@@ -184,7 +184,7 @@ def test_weight_average_follows_diffusers_ema_schedule():
 def test_ema_policy_samples_with_the_average_in_eval_mode_and_saves_it(tmp_path):
     config = make_config(use_ema=True)
     policy = RagDiffPolicy(config).train()
-    optimised = {id(p) for group in [policy.get_optim_params()] for p in group}
+    optimised = {id(p) for p in policy.get_optim_params()}  # one group: no `aux_lr` here
     assert not optimised & {id(p) for p in policy.ema_model.parameters()}
     assert policy.inference_model is policy.model  # nothing averaged yet
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
