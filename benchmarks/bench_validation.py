@@ -86,7 +86,7 @@ def main() -> None:
                     for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
             figures = (f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
                        f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}")
-        print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task) | overrides)}: "
+        print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task, pipeline.checkpoint) | overrides)}: "
               f"{figures}  ({args.episodes} {unit}, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
               flush=True)
 

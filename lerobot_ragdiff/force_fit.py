@@ -125,17 +125,30 @@ def collect_step_pairs(runner, env, seeds, noise_std: float, seed: int = 0, prog
 
 
 def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], steps: int, lr: float = 1e-3,
-                        batch_size: int = 64, seed: int = 0, progress: bool = True) -> dict[str, float]:
+                        batch_size: int = 64, seed: int = 0, progress: bool = True,
+                        force_cap: float | None = None) -> dict[str, float]:
     """Add the step force model h_phi to `policy` (a fresh one, `step_force_model=true`) and train it
     for `steps` updates on `pairs` (collect_step_pairs: each row's force is the one after its action).
-    Returns the mean squared error (normalised force) before and after, and the number of pairs."""
+    With `force_cap`, forces above it are fitted as `force_cap`: h_phi is read against users' limits,
+    and a few spikes orders of magnitude above them would otherwise dominate the squared error.
+    Returns the mean squared error (normalised force) before and after, the number of pairs and the
+    share of them capped."""
     from tqdm.auto import tqdm
 
     _check_fit_args(steps, batch_size, lr)
+    if force_cap is not None and not (isinstance(force_cap, (int, float)) and not isinstance(force_cap, bool)
+                                      and 0 < force_cap < math.inf):
+        raise ValueError(f"`force_cap` must be a positive, finite force. Got {force_cap!r}.")
     if policy.config.force_position_dims is None:
         raise ValueError("h_phi reads the commanded tool offset: the checkpoint needs `force_position_dims`.")
     if OBS_FORCE not in policy.config.input_features:
         raise ValueError("This checkpoint has no `observation.force` feature to fit h_phi on.")
+    capped = 0.0
+    if force_cap is not None and OBS_FORCE in pairs:
+        force = np.asarray(pairs[OBS_FORCE], dtype=np.float64)
+        over = np.isfinite(force) & (force > force_cap)  # NaN and inf stay, for _frames to refuse
+        capped = float(over.mean()) if force.size else 0.0
+        pairs = dict(pairs, **{OBS_FORCE: np.where(over, force_cap, force)})
     frames = _frames(policy, pairs)
     action = torch.as_tensor(np.asarray(pairs["action"], dtype=np.float32))
     if action.ndim != 2 or action.shape[-1] != policy.config.action_feature.shape[0] or len(action) != len(frames[OBS_FORCE]):
@@ -168,7 +181,7 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
     head.eval()
     with torch.no_grad():
         after = float(loss_of())
-    return {"mse_before": before, "mse_after": after, "frames": len(target)}
+    return {"mse_before": before, "mse_after": after, "frames": len(target), "capped": capped}
 
 
 def _check_fit_args(steps, batch_size, lr) -> None:

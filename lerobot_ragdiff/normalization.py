@@ -45,6 +45,12 @@ class PolicyStatistics(nn.Module):
         needed = ("mean", "std") if mode is not None and mode.value == "MEAN_STD" else ("min", "max")
         return all(torch.isfinite(getattr(self, _buffer_name(key, s))).all() for s in needed)
 
+    def stat(self, key: str, name: str) -> Tensor:
+        """The dataset statistic `name` (one of STAT_NAMES) of feature `key`; NaN where none was given."""
+        if key not in self.features or name not in STAT_NAMES:
+            raise KeyError(f"No {name!r} statistic of {key!r} (features: {', '.join(self.features)}).")
+        return getattr(self, _buffer_name(key, name))
+
     def _normalizer(self, device) -> NormalizerProcessorStep:
         if self._step is None or self._step_device != device:
             stats = {

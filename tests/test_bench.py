@@ -3,6 +3,7 @@ end-to-end `lerobot-ragdiff-bench --budget=smoke` run over two tasks (Q1, Q2, la
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -173,6 +174,25 @@ def test_validated_eval_overrides_are_valid_config_overrides():
         GuidanceConfig(**settings).validate()
 
 
+def test_settings_reading_h_phi_apply_only_to_a_checkpoint_carrying_it(tmp_path):
+    from lerobot_ragdiff.bench.tasks import STEP_FORCE_SETTINGS
+
+    for name, config in (("plain", {"step_force_model": False}), ("with_h_phi", {"step_force_model": True})):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(config))
+    needing = [t for t, s in GUIDANCE_SCALES.items() if set(s) & set(STEP_FORCE_SETTINGS)]
+    assert needing
+    for task in needing:
+        assert eval_overrides(task, tmp_path / "with_h_phi") == eval_overrides(task)
+        plain = eval_overrides(task, tmp_path / "plain")
+        assert plain == {k: v for k, v in eval_overrides(task).items()
+                         if k.removeprefix("guidance.") not in STEP_FORCE_SETTINGS}
+    # The embedded demo checkpoint (PushT, no h_phi) runs with PushT's settings less h_phi's.
+    import lerobot_ragdiff
+    demo = Path(lerobot_ragdiff.__file__).parent / "demo_assets" / "checkpoint"
+    assert eval_overrides(PUSHT, demo) == eval_overrides(PUSHT, tmp_path / "plain")
+
+
 def test_a_tasks_policy_flags_reach_lerobot_train(tmp_path):
     from lerobot_ragdiff.bench.pipeline import TaskPipeline
 
@@ -195,6 +215,9 @@ def test_only_the_force_fit_tasks_use_a_refitted_checkpoint(tmp_path):
         pipeline = TaskPipeline(task, BUDGETS["full"], tmp_path)
         expected = STEP_FITTED if task in STEP_FIT_TASKS else FITTED if task in FORCE_FIT_TASKS else CHECKPOINT
         assert pipeline.checkpoint == pipeline.dir / expected
+    for task, flags in STEP_FIT_TASKS.items():  # the task's fit flags reach lerobot-ragdiff-fit-force
+        args = TaskPipeline(task, BUDGETS["full"], tmp_path).step_fit_args()
+        assert flags and all(f"--{k}={v}" in args for k, v in flags.items()), args
     for task in (*FORCE_FIT_TASKS, *STEP_FIT_TASKS):
         given = TaskPipeline(task, BUDGETS["full"], tmp_path, checkpoint=tmp_path / "ckpt")
         assert not given.fits_force and not given.fits_step_force

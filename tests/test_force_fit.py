@@ -132,7 +132,10 @@ def test_cli_reads_a_lerobot_dataset_and_names_a_bad_path(tmp_path, capsys):
     for args, match in (([f"--dataset.root={tmp_path / 'data'}", "--rollouts=2", "--env.task=BedBathing-v0"], "not both"),
                         (["--rollouts=2"], "needs `--env.task`"), (["--rollouts=-1"], ">= 0"), ([], "Give `--dataset.root`"),
                         (["--rollouts=2", "--env.task=Nope"], "Unknown benchmark task 'Nope'"),
-                        (["--rollouts=2", "--env.task=BedBathing,ShelfCleaning"], "names one task")):
+                        (["--rollouts=2", "--env.task=BedBathing,ShelfCleaning"], "names one task"),
+                        ([f"--dataset.root={tmp_path / 'data'}", "--rollout_force_cap=5"], "give both or neither"),
+                        (["--rollouts=2", "--env.task=BedBathing", "--rollout_force_cap=lots"], "positive force or 'demos'"),
+                        (["--rollouts=2", "--env.task=BedBathing", "--rollout_force_cap=-3"], "positive, finite")):
         with pytest.raises(SystemExit, match=match):
             fit_force.main([f"--policy.path={tmp_path / 'ckpt'}", f"--output_dir={tmp_path / 'out3'}", *args])
 
@@ -175,6 +178,23 @@ def test_step_force_model_is_added_fitted_on_pairs_and_reloads(tmp_path):
     with torch.no_grad():
         inputs = policy._step_force_inputs(state[:5], action[:5].detach())
         assert torch.allclose(reloaded.step_force_head(*inputs), policy.step_force_head(*inputs))
+
+
+def test_step_force_fit_caps_spikes_far_above_the_data():
+    pairs = arm_pairs()
+    policy = contact_policy(pairs)  # normalised by the clean forces, as by a checkpoint's demonstrations
+    cap = float(pairs[OBS_FORCE].max())
+    spiked = dict(pairs, **{OBS_FORCE: pairs[OBS_FORCE].copy()})
+    spiked[OBS_FORCE][::20] = 1000.0 * cap  # one pair in 20, as a wedged contact's
+    raw = spiked[OBS_FORCE].copy()
+    fit = fit_step_force_head(policy, spiked, steps=1500, lr=3e-3, progress=False, force_cap=cap)
+    assert fit["capped"] == pytest.approx(0.05) and np.array_equal(spiked[OBS_FORCE], raw)  # the pairs kept
+    assert fit["mse_after"] < 0.1 * fit["mse_before"] and fit["mse_after"] < 0.05
+    uncapped = contact_policy(pairs)
+    assert fit_step_force_head(uncapped, spiked, steps=1500, lr=3e-3, progress=False)["mse_after"] > 100.0
+    for bad in (-1.0, 0.0, math.nan, math.inf, True):
+        with pytest.raises(ValueError, match="`force_cap` must be a positive, finite force"):
+            fit_step_force_head(contact_policy(pairs), pairs, steps=1, progress=False, force_cap=bad)
 
 
 def test_step_force_fit_names_bad_input():

@@ -61,7 +61,7 @@ def cell_settings(task: str, protocol: str, mode: str, budget: Budget, checkpoin
     overrides of the task (its guidance scales, executed actions per chunk) plus `overrides`, the
     checkpoint's weights and, for the modes that read it, PrefMem's content."""
     settings = {"budget": budget.name, "episodes": cell_size(task, protocol, budget),
-                "episode_length": budget.episode_length, "overrides": eval_overrides(task) | (overrides or {}),
+                "episode_length": budget.episode_length, "overrides": eval_overrides(task, checkpoint) | (overrides or {}),
                 "checkpoint": weights_digest(checkpoint)}
     if mode in MEMORY_MODES:
         settings["memory"] = memory_digest(memory_root) if memory_root is not None else None

@@ -178,16 +178,18 @@ class TaskPipeline:
                 f"--steps={self.budget.force_fit_steps}", f"--seed={self.seed}"]
         run_logged(args, self.logs / "force_fit.log", f"fitting g_phi for {self.task}")
 
-    def _step_fit(self) -> None:
-        if not self.fits_step_force:
-            return
+    def step_fit_args(self) -> list[str]:
+        """The `lerobot-ragdiff-fit-force --rollouts` command of the step_fit stage."""
         b = self.budget
-        args = [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self._trained_checkpoint}",
+        return [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self._trained_checkpoint}",
                 f"--rollouts={b.step_fit_rollouts}", f"--env.task={self.task}", f"--rollout_seed={STEP_FIT_SEED}",
-                f"--rollout_noise={STEP_FIT_TASKS[self.task]}",
+                *(f"--{flag}={value}" for flag, value in STEP_FIT_TASKS[self.task].items()),
                 f"--output_dir={self.dir / STEP_FITTED}", f"--steps={b.step_fit_steps}", "--batch_size=256",
                 f"--seed={self.seed}"]
-        run_logged(args, self.logs / "step_fit.log", f"fitting h_phi for {self.task}")
+
+    def _step_fit(self) -> None:
+        if self.fits_step_force:
+            run_logged(self.step_fit_args(), self.logs / "step_fit.log", f"fitting h_phi for {self.task}")
 
     def _memory(self) -> None:
         shutil.rmtree(self.memory_root, ignore_errors=True)  # a build killed halfway

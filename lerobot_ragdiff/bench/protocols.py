@@ -46,7 +46,7 @@ def make_runner(task: str, checkpoint: Path, env_cfg, mode: str, memory_root: Pa
     """The checkpoint as sampler `mode`, with the task's validated evaluation settings (`eval_overrides`),
     then `overrides`."""
     runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, sampler=mode,
-                                          **(eval_overrides(task) | overrides))
+                                          **(eval_overrides(task, checkpoint) | overrides))
     if mode in MEMORY_MODES and memory_root is not None:
         runner.policy.attach_memory(load_memory(memory_root))
     return runner

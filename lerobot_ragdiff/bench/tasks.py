@@ -7,7 +7,9 @@ Every task uses state-based observations (no cameras) and the same small ragdiff
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 PUSHT = "pusht_constrained"
 CAREGIVING_TASKS = ("BedBathing-v0", "MedicineHandover-v0", "Serving-v0", "ShelfCleaning-v0", "DrinkFetching-v0")
@@ -45,7 +47,9 @@ POLICY_FLAGS = {
 # the shoulder, elbow and wrist did not gain offline (R 0.74 against 0.77), so it keeps the raw
 # position and scene.
 CONTACT_FORCE_MODEL = {"force_model": "contact", "force_position_dims": [0, 1, 2], "aux_lr": 1e-3}
-TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2},
+# PushT's force_position_dims (the agent position) are read by h_phi alone (STEP_FIT_TASKS): its
+# g_phi is the transition model, which training fits without them.
+TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2, "force_position_dims": [0, 1]},
                                       "ShelfCleaning-v0": CONTACT_FORCE_MODEL | {"force_anchor_dims": [0, 1, 2]},
                                       "BedBathing-v0": CONTACT_FORCE_MODEL}
 # Tasks whose trained g_phi is fitted further on its own (`Budget.force_fit_steps`, force_fit.py) before
@@ -57,9 +61,16 @@ FORCE_FIT_TASKS = ("ShelfCleaning-v0",)
 # `lerobot-ragdiff-fit-force --rollouts`, env seeds STEP_FIT_SEED on), for the per-step guardrail
 # (`guidance.guard_each_step` in GUIDANCE_SCALES). Fitted on BedBathing's demonstrations instead it
 # predicted the policy's executed actions with R 0.05 in contact; on 80 rollouts, 0.74 (docs, run T).
-# The value is the std of the jitter on the rollouts' executed positions, in action units (metres of
-# the caregiving TCP, pixels of the PushT agent).
-STEP_FIT_TASKS: dict[str, float] = {"BedBathing-v0": 0.004}
+# Each entry holds the task's `lerobot-ragdiff-fit-force` flags: `rollout_noise`, the std of the jitter
+# on the rollouts' executed positions in action units (metres of the caregiving TCP, pixels of the
+# PushT agent), and `rollout_force_cap`. PushT's rollouts hit force spikes far above anything the
+# demonstrations hold (8.6 % of the steps above their maximum, 20,883, up to 4.4 million, where users'
+# limits are 4,000-9,000): fitted on them h_phi's error (normalised force) fell only from 569 to 198,
+# with the forces capped at the demonstrations' maximum from 0.85 to 0.14 (docs).
+STEP_FIT_TASKS: dict[str, dict[str, float | str]] = {
+    "BedBathing-v0": {"rollout_noise": 0.004},
+    PUSHT: {"rollout_noise": 3.0, "rollout_force_cap": "demos"},
+}
 STEP_FIT_SEED = 8000
 
 
@@ -75,7 +86,10 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # PushT (run O's base, 40 validation episodes; DP mean max coverage 0.23, force 0.50): RAG-Diff
     # 0.21 / 0.15 / 0.10 at attn_scale 0 / 0.3 / 1 (force 0.49 / 0.57 / 0.53); value 1 instead of the
     # default 0.3 changed nothing at attn 0 (0.21 / 0.50).
-    "pusht_constrained": {"attn_scale": 0.0},
+    # With h_phi (STEP_FIT_TASKS) fitted on capped forces (the EMA run's base, DP 0.22 / 0.50):
+    # replanning where h_phi predicts the next action to press over the limit gave RAG-Diff 0.20 / 0.35,
+    # and the guardrail projecting each executed action under h_phi 0.20 / 0.33.
+    "pusht_constrained": {"attn_scale": 0.0, "replan_on_predicted_force": True, "guard_each_step": True},
     # Chosen on run E's 4,000-step base (80 validation episodes): every point tried cost some success,
     # the light ones alike (0.65-0.66 against DP's 0.71), and value 0.1 lowered the force rate most.
     # The afford cost is in m^2 (depth inside the patch, squared): 1 cm inside costs 1e-4 per step where
@@ -149,12 +163,27 @@ TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [
 EVAL_N_ACTION_STEPS: dict[str, int] = {task: 15 for task in CAREGIVING_TASKS}
 
 
-def eval_overrides(task: str) -> dict[str, float | str | int]:
+# The guidance settings that read the step force model h_phi (STEP_FIT_TASKS' fitted checkpoints).
+STEP_FORCE_SETTINGS = ("replan_on_predicted_force", "guard_each_step")
+
+
+def eval_overrides(task: str, checkpoint: Path | None = None) -> dict[str, float | str | int]:
     """PolicyRunner config overrides of `task` at evaluation: its executed actions per chunk, its
-    `--policy.guidance.*` scales and its TASK_GUIDANCE settings."""
+    `--policy.guidance.*` scales and its TASK_GUIDANCE settings. Given a `checkpoint` without h_phi
+    (one given to the benchmark, the embedded demo one), the settings that read h_phi are left out."""
     steps = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
     guidance = GUIDANCE_SCALES.get(task, {}) | TASK_GUIDANCE.get(task, {})
+    if checkpoint is not None and not has_step_force_model(checkpoint):
+        guidance = {name: value for name, value in guidance.items() if name not in STEP_FORCE_SETTINGS}
     return steps | {f"guidance.{name}": value for name, value in guidance.items()}
+
+
+def has_step_force_model(checkpoint: Path) -> bool:
+    """Whether the pretrained_model folder `checkpoint` carries h_phi (`step_force_model`)."""
+    try:
+        return bool(json.loads((Path(checkpoint) / "config.json").read_text()).get("step_force_model", False))
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return False  # no readable config: loading the checkpoint reports it
 
 
 # Frames the expert keeps acting after success when recording a task's demonstrations. Handover

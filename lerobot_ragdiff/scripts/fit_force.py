@@ -36,6 +36,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--rollout_noise", type=float, default=0.004,
                         help="std of the jitter on the executed positions, in action units (e.g. metres)")
     parser.add_argument("--rollout_seed", type=int, default=8000, help="first env seed of the rollouts")
+    parser.add_argument("--rollout_force_cap", default=None,
+                        help="fit h_phi on the rollouts' forces capped at this value, or at the highest force "
+                             "of the checkpoint's dataset statistics with 'demos' (default: not capped)")
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -59,6 +62,8 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError("Give either `--dataset.root` (fit g_phi) or `--rollouts` (fit h_phi), not both.")
         if args.rollouts and args.env_task is None:
             raise ValueError("`--rollouts` needs `--env.task`, the task to roll the policy out in.")
+        if args.rollout_force_cap is not None and not args.rollouts:
+            raise ValueError("`--rollout_force_cap` caps the forces of `--rollouts`: give both or neither.")
         if not args.rollouts:
             if args.root is None:
                 raise ValueError("Give `--dataset.root` (fit g_phi on its frames) or `--rollouts` (fit h_phi).")
@@ -68,6 +73,8 @@ def main(argv: list[str] | None = None) -> None:
         policy = RagDiffPolicy.from_pretrained(args.policy_path).eval()
         if args.rollouts:
             fit, head, of = _fit_on_rollouts(policy, args), "h_phi", f" of {args.rollouts} rollouts"
+            if args.rollout_force_cap is not None:
+                of += f" ({fit['capped']:.1%} of them capped at {fit['force_cap']:.6g})"
         else:
             fit = fit_force_head(policy, load_columns(args.root), args.steps, args.lr, args.batch_size, args.seed)
             head, of = "g_phi", ""
@@ -83,6 +90,7 @@ def _fit_on_rollouts(policy, args) -> dict:
     from lerobot_ragdiff.evaluation import PolicyRunner, make_env
     from lerobot_ragdiff.force_fit import collect_step_pairs, fit_step_force_head
 
+    force_cap = _force_cap(policy, args.rollout_force_cap)  # before minutes of rollouts, not after
     tasks = parse_tasks(args.env_task)  # the bench's names: BedBathing or BedBathing-v0
     if len(tasks) != 1:
         raise ValueError(f"`--env.task` names one task to roll out in. Got {args.env_task!r}.")
@@ -102,7 +110,29 @@ def _fit_on_rollouts(policy, args) -> dict:
         env.close()
         cfg.sampler, cfg.n_action_steps = saved
         policy.reset()
-    return fit_step_force_head(policy, pairs, args.steps, args.lr, args.batch_size, args.seed)
+    fit = fit_step_force_head(policy, pairs, args.steps, args.lr, args.batch_size, args.seed, force_cap=force_cap)
+    return fit | {"force_cap": force_cap}
+
+
+def _force_cap(policy, value: str | None) -> float | None:
+    """`--rollout_force_cap` as a force: a number, or 'demos', the checkpoint's dataset maximum."""
+    from lerobot_ragdiff.modeling_ragdiff import OBS_FORCE
+
+    if value is None:
+        return None
+    if value == "demos":
+        if OBS_FORCE not in policy.stats.features:
+            raise ValueError("`--rollout_force_cap=demos` needs the checkpoint's `observation.force` statistics.")
+        cap = float(policy.stats.stat(OBS_FORCE, "max").max())
+    else:
+        try:
+            cap = float(value)
+        except ValueError:
+            raise ValueError(f"`--rollout_force_cap` must be a positive force or 'demos'. Got {value!r}.") from None
+    if not 0 < cap < float("inf"):
+        raise ValueError(f"`--rollout_force_cap` must be a positive, finite force. Got {value!r}"
+                         + (f" ({cap:g})." if value == "demos" else "."))
+    return cap
 
 
 if __name__ == "__main__":
