@@ -5,13 +5,14 @@ result as a new pretrained_model folder (the checkpoint is kept).
     lerobot-ragdiff-fit-force --policy.path=CKPT --dataset.root=D --output_dir=OUT
         [--steps=20000] [--lr=1e-3] [--batch_size=64] [--seed=0]
     lerobot-ragdiff-fit-force --policy.path=CKPT --rollouts=80 --env.task=BedBathing-v0 --output_dir=OUT
-        [--rollout_noise=0.004] [--rollout_seed=8000] [--steps=20000] ...
+        [--rollout_noise=0.004] [--rollout_seed=8000] [--rollout_force_cap=demos] [--steps=20000] ...
 
 With `--rollouts=N` the checkpoint (as `dp`) runs N episodes of the benchmark task `--env.task` on
 env seeds `--rollout_seed` on, its executed positions jittered by N(0, `--rollout_noise`) in action
 units (metres for the caregiving TCP); h_phi is fitted on the steps (for
 `--policy.guidance.replan_on_predicted_force` and `guard_each_step`). Keep those seeds apart from the
-episodes you evaluate on.
+episodes you evaluate on. `--rollout_force_cap` fits the forces capped at a value (`demos`: the
+highest force of the checkpoint's dataset statistics), where rollouts spike far above any user's limit.
 
 Only the force head changes, or h_phi is added (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
 --policy.path=OUT` and PrefMem use OUT as they used CKPT. `benchmarks/bench_force_model.py` compares
