@@ -184,8 +184,10 @@ class RagDiffPolicy(PreTrainedPolicy):
                 self._queues[ACTION].clear()  # a new statement: replan now, do not finish the old chunk
         if self._queues[ACTION] and self._guided_goal_reached(batch):
             self._queues[ACTION].clear()  # e.g. the drink is held: its goal would pull the rest of the chunk back
-        # h_phi's input this step, for the predicted-excess replan and the per-step guardrail alike.
-        state = self._state_features(self._queued_window()) if self.step_force_head is not None else None
+        # h_phi's input this step, built only where a force check reads it (not in dp mode, say).
+        reads_state = self._step_guard_limits or (self._guiding_force_limits
+                                                  and self.config.guidance.replan_on_predicted_force)
+        state = self._state_features(self._queued_window()) if reads_state else None
         if self._queues[ACTION] and self._guiding_force_limit_exceeded(batch, state):
             self._queues[ACTION].clear()  # the plan did not keep the limit: plan again from here
         if len(self._queues[ACTION]) == 0:
@@ -194,8 +196,9 @@ class RagDiffPolicy(PreTrainedPolicy):
             actions = self.predict_action_chunk(batch, noise=noise)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         action = self._queues[ACTION].popleft()
-        if self._step_guard_limits:
-            action = self._step_guard(action, state)
+        if self._step_guard_limits:  # a chunk planned just now may have set them
+            action = self._step_guard(action, state if state is not None
+                                      else self._state_features(self._queued_window()))
         return action
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:

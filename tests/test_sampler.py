@@ -519,6 +519,24 @@ def test_replan_on_predicted_force_replans_before_a_planned_action_presses_over_
         assert len(policy._queues["action"]) == (config.n_action_steps - 1 if predicted else left - 2)
 
 
+@pytest.mark.parametrize("sampler", ["dp", "value"])
+def test_h_phi_state_is_built_only_where_a_force_check_reads_it(sampler, monkeypatch):
+    config, policy = step_guard_policy(replan_on_predicted_force=True)
+    config.sampler = sampler
+    obs = {"observation.state": torch.full((1, 2), 1.0), "observation.environment_state": torch.zeros(1, 6),
+           "observation.force": torch.full((1, 1), -1.0)}
+    built = []
+    features = policy._state_features
+    monkeypatch.setattr(policy, "_state_features", lambda *a, **k: built.append(1) or features(*a, **k))
+    with torch.inference_mode():
+        policy.reset()
+        policy.select_action(obs)  # plans a chunk
+        policy._queues["action"][0] = torch.ones(1, 3)  # at the tool: h_phi predicts 0 N, no replan
+        built.clear()
+        policy.select_action(obs)  # executes it: only the predicted-excess check reads h_phi
+    assert len(built) == (1 if sampler == "value" else 0)
+
+
 def test_replan_on_predicted_force_needs_a_step_force_model():
     config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
                          sampler="value", guidance=GuidanceConfig(replan_on_predicted_force=True,
