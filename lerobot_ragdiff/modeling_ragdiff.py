@@ -328,9 +328,10 @@ class RagDiffPolicy(PreTrainedPolicy):
         return out
 
     def _project_under_limit(self, force, a_norm: Tensor, limit: float) -> Tensor:
-        """Newton steps on a force model until it predicts `limit` or less, each at most
-        `guard_max_step` long (the model is learned: where it is flat a full step leaves the data)."""
+        """Newton steps on a force model until it predicts `guard_force_fraction` x `limit` or less, each
+        at most `guard_max_step` long (the model is learned: where it is flat a full step leaves the data)."""
         g = self.config.guidance
+        limit = limit * g.guard_force_fraction
         for _ in range(g.guard_iters):
             excess = torch.clamp(force(a_norm) - limit, min=0.0)
             if not (excess > 0).any():

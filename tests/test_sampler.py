@@ -466,9 +466,9 @@ def step_guard_policy(**guidance):
     return config, policy
 
 
-@pytest.mark.parametrize("guarded", [True, False])
-def test_step_guard_projects_each_executed_action_under_the_limit(guarded):
-    _, policy = step_guard_policy(guard_iters=400, guard_max_step=0.01)
+@pytest.mark.parametrize("guarded,fraction", [(True, 1.0), (True, 0.5), (False, 1.0)])
+def test_step_guard_projects_each_executed_action_under_the_limit(guarded, fraction):
+    _, policy = step_guard_policy(guard_iters=400, guard_max_step=0.01, guard_force_fraction=fraction)
     # the tool measured at the top of its range (5 m): every command lies below it and presses
     obs = {"observation.state": torch.full((1, 2), 1.0), "observation.environment_state": torch.zeros(1, 6),
            "observation.force": torch.full((1, 1), -1.0)}
@@ -482,8 +482,8 @@ def test_step_guard_projects_each_executed_action_under_the_limit(guarded):
         state = policy._state_features(policy._queued_window())
         force = policy._step_force_fn(state)
     assert float(force(planned)) > 3.0  # the plan presses too hard: the check below is not vacuous
-    if guarded:
-        assert float(force(action)) <= 3.0 + 1e-3
+    if guarded:  # to the limit, or to the fraction of it that leaves a margin for h_phi's error
+        assert 3.0 * fraction - 0.05 <= float(force(action)) <= 3.0 * fraction + 1e-3
         assert float((action - planned).abs().max()) > 0
     else:
         assert torch.equal(action, planned)
@@ -500,6 +500,9 @@ def test_step_guard_needs_a_step_force_model():
         make_config(input_features=FORCE_INPUTS, step_force_model=True)
     with pytest.raises(ValueError, match="guard_each_step"):
         GuidanceConfig(guard_each_step=1).validate()
+    for fraction in (0.0, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match="guard_force_fraction"):
+            GuidanceConfig(guard_force_fraction=fraction).validate()
 
 
 @pytest.mark.parametrize("predicted", [True, False])
