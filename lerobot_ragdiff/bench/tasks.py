@@ -90,8 +90,11 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # replanning where h_phi predicts the next action to press over the limit gave RAG-Diff 0.20 / 0.35,
     # and the guardrail projecting each executed action under h_phi 0.20 / 0.33 at 5 iterations of at
     # most 0.01 (2.6 px), 0.20 / 0.27 at 12 of 0.03 and 0.20 / 0.27 at 20 of 0.05.
+    # The guardrail projecting to a fraction of the limit, a margin for h_phi's error (run W's base, DP
+    # 0.23 / 0.50): 0.22 / 0.25 at 1, 0.20 / 0.20 at 0.85, 0.21 / 0.19 at 0.7, 0.19 / 0.15 at 0.5 and
+    # 0.15 / 0.15 at 0.3.
     "pusht_constrained": {"attn_scale": 0.0, "replan_on_predicted_force": True, "guard_each_step": True,
-                          "guard_iters": 12, "guard_max_step": 0.03},
+                          "guard_iters": 12, "guard_max_step": 0.03, "guard_force_fraction": 0.7},
     # Chosen on run E's 4,000-step base (80 validation episodes): every point tried cost some success,
     # the light ones alike (0.65-0.66 against DP's 0.71), and value 0.1 lowered the force rate most.
     # The afford cost is in m^2 (depth inside the patch, squared): 1 cm inside costs 1e-4 per step where
