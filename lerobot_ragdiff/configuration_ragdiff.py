@@ -52,6 +52,8 @@ class GuidanceConfig:
         guard_force_fraction: the guardrail's force projection stops once the force model predicts this
             fraction of the limit or less (1, the default: the limit itself). Below 1 it leaves a margin
             for the model's error: a violation the guardrail misses is one the model under-predicts.
+        replan_force_fraction: `replan_on_predicted_force` replans where h_phi predicts more than this
+            fraction of the limit (1, the default: the limit itself), the same margin for the replan.
         preference: a `Preference` (a mapping; JSON on the CLI) stated from the start of every episode (a CLI shortcut for
             `policy.update_preference`); it takes priority over retrieved preferences.
         preference_codec: decoder of `observation.preference` ("auto" picks by vector size; see
@@ -107,6 +109,7 @@ class GuidanceConfig:
     guard_iters: int = 5
     guard_max_step: float = 0.01
     guard_force_fraction: float = 1.0
+    replan_force_fraction: float = 1.0
     train_constraint: dict | None = None
     preference_codec: str = "auto"
     preference: dict | None = None
@@ -138,10 +141,10 @@ class GuidanceConfig:
             raise ValueError(f"`guidance.sr_samples` must be >= 1. Got {self.sr_samples}.")
         if not (isinstance(self.guard_max_step, (int, float)) and 0 < self.guard_max_step < float("inf")):
             raise ValueError(f"`guidance.guard_max_step` must be a positive, finite number. Got {self.guard_max_step!r}.")
-        if isinstance(self.guard_force_fraction, bool) or not isinstance(self.guard_force_fraction, (int, float)) \
-                or not 0 < self.guard_force_fraction <= 1:
-            raise ValueError("`guidance.guard_force_fraction` must be a number in (0, 1]. "
-                             f"Got {self.guard_force_fraction!r}.")
+        for name in ("guard_force_fraction", "replan_force_fraction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1:
+                raise ValueError(f"`guidance.{name}` must be a number in (0, 1]. Got {value!r}.")
         if self.guard_iters < 1:
             raise ValueError(f"`guidance.guard_iters` must be >= 1. Got {self.guard_iters}.")
         for name in ("attn_window", "value_window"):

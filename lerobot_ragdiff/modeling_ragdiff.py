@@ -659,7 +659,8 @@ class RagDiffPolicy(PreTrainedPolicy):
     def _guiding_force_limit_exceeded(self, batch: dict[str, Tensor], state: Tensor | None) -> bool:
         """Whether a sample's measured force is over the limit that guided its current chunk
         (`guidance.replan_on_force`), or h_phi predicts, from the current normalised state features
-        `state` (B, F), that its next planned action will press over it (`guidance.replan_on_predicted_force`)."""
+        `state` (B, F), that its next planned action will press over `replan_force_fraction` of it
+        (`guidance.replan_on_predicted_force`)."""
         g = self.config.guidance
         if not self._guiding_force_limits:
             return False
@@ -669,7 +670,8 @@ class RagDiffPolicy(PreTrainedPolicy):
                 return True
         if g.replan_on_predicted_force:
             force = self._step_force_fn(state)(self._queues[ACTION][0])
-            return any(float(force[i]) > limit for i, limit in self._guiding_force_limits if i < len(force))
+            return any(float(force[i]) > limit * g.replan_force_fraction
+                       for i, limit in self._guiding_force_limits if i < len(force))
         return False
 
     @staticmethod

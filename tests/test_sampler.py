@@ -500,9 +500,10 @@ def test_step_guard_needs_a_step_force_model():
         make_config(input_features=FORCE_INPUTS, step_force_model=True)
     with pytest.raises(ValueError, match="guard_each_step"):
         GuidanceConfig(guard_each_step=1).validate()
-    for fraction in (0.0, 1.5, float("nan"), True):
-        with pytest.raises(ValueError, match="guard_force_fraction"):
-            GuidanceConfig(guard_force_fraction=fraction).validate()
+    for name in ("guard_force_fraction", "replan_force_fraction"):
+        for fraction in (0.0, 1.5, float("nan"), True):
+            with pytest.raises(ValueError, match=name):
+                GuidanceConfig(**{name: fraction}).validate()
 
 
 @pytest.mark.parametrize("predicted", [True, False])
@@ -520,6 +521,23 @@ def test_replan_on_predicted_force_replans_before_a_planned_action_presses_over_
         policy._queues["action"][0] = torch.zeros(1, 3)  # 2.5 m below the tool: 2,500 N predicted
         policy.select_action(obs)
         assert len(policy._queues["action"]) == (config.n_action_steps - 1 if predicted else left - 2)
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.5])
+def test_replan_on_predicted_force_replans_at_a_fraction_of_the_limit(fraction):
+    config, policy = step_guard_policy(replan_on_predicted_force=True, replan_force_fraction=fraction)
+    obs = {"observation.state": torch.full((1, 2), 1.0), "observation.environment_state": torch.zeros(1, 6),
+           "observation.force": torch.full((1, 1), -1.0)}
+    with torch.inference_mode():
+        policy.reset()
+        policy.select_action(obs)
+        left = len(policy._queues["action"])
+        policy._queues["action"][0] = torch.full((1, 3), 0.998)  # 2 mm below the tool: 2 N of the 3 allowed
+        assert 1.9 < float(policy._step_force_fn(policy._state_features(policy._queued_window()))(
+            policy._queues["action"][0])) < 2.1
+        policy.select_action(obs)
+    # under the limit, over half of it: only the margin replans
+    assert len(policy._queues["action"]) == (left - 1 if fraction == 1.0 else config.n_action_steps - 1)
 
 
 @pytest.mark.parametrize("sampler", ["dp", "value"])
