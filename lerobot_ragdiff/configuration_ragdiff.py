@@ -20,6 +20,7 @@ OBS_TOKEN_LAYOUTS = ("per_modality", "per_step")
 SAMPLERS = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
 FORCE_MODELS = ("transition", "contact")
 VALUE_TERMS = ("force", "afford", "goal")  # the value functions of eq. 12
+VALUE_FORCE_MODELS = ("g_phi", "h_phi")  # what value guidance's force term differentiates
 ENCODERS = ("policy", "clip", "siglip")
 INDEX_KINDS = ("auto", "exact", "faiss")
 FORCE_LIMIT_RULES = ("nearest", "strictest")
@@ -52,6 +53,10 @@ class GuidanceConfig:
         guard_force_fraction: the guardrail's force projection stops once the force model predicts this
             fraction of the limit or less (1, the default: the limit itself). Below 1 it leaves a margin
             for the model's error: a violation the guardrail misses is one the model under-predicts.
+        value_force_model: the force model value guidance's force term differentiates: "g_phi" (the
+            default, `force_model`) or "h_phi", the step force model (`step_force_model`) applied to
+            each step of the chunk from the current observation, with step tau's tool taken to be at
+            step tau-1's commanded position (it tracks its targets). Needs a checkpoint with h_phi.
         replan_force_fraction: `replan_on_predicted_force` replans where h_phi predicts more than this
             fraction of the limit (1, the default: the limit itself), the same margin for the replan.
         preference: a `Preference` (a mapping; JSON on the CLI) stated from the start of every episode (a CLI shortcut for
@@ -110,6 +115,7 @@ class GuidanceConfig:
     guard_max_step: float = 0.01
     guard_force_fraction: float = 1.0
     replan_force_fraction: float = 1.0
+    value_force_model: str = "g_phi"
     train_constraint: dict | None = None
     preference_codec: str = "auto"
     preference: dict | None = None
@@ -164,6 +170,9 @@ class GuidanceConfig:
                                  f"environment-state index. Got {choice!r}: {dim!r}.")
         if self.choice_done:
             self.choice_done = {str(k): v for k, v in self.choice_done.items()}
+        if self.value_force_model not in VALUE_FORCE_MODELS:
+            raise ValueError(f"`guidance.value_force_model` must be one of {VALUE_FORCE_MODELS}. "
+                             f"Got {self.value_force_model!r}.")
         for name in ("replan_on_force", "replan_on_predicted_force", "guard_each_step"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`guidance.{name}` must be true or false. Got {getattr(self, name)!r}.")

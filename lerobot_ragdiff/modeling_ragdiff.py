@@ -363,6 +363,23 @@ class RagDiffPolicy(PreTrainedPolicy):
 
         return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
 
+    def _step_force_chunk_fn(self, state: Tensor):
+        """h_phi over a chunk (`guidance.value_force_model="h_phi"`): normalised chunk (B, T, A) ->
+        predicted force in physical units (B, T), given the normalised state features (B, 1, F) of the
+        current observation. Step 0 reads the measured tool position; step tau the commanded position
+        of step tau-1, which the tool tracks; the rest of the state stays the current one."""
+        dims, n_state = list(self.config.force_position_dims), self.config.robot_state_feature.shape[0]
+        commanded = self._position_dims(len(dims))
+
+        def normalised(x: Tensor) -> Tensor:
+            s = state.expand(*x.shape[:-1], state.shape[-1])
+            robot = self.stats.unnormalize(s[..., :n_state], OBS_STATE).clone()
+            robot[:, 1:, dims] = self.stats.unnormalize(x[:, :-1], ACTION)[..., commanded]
+            s = torch.cat([self.stats.normalize(robot, OBS_STATE), s[..., n_state:]], dim=-1)
+            return self.step_force_head(*self._step_force_inputs(s, x))
+
+        return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+
     def _state_feature_dim(self) -> int:
         dim = self.config.robot_state_feature.shape[0]
         if self.config.env_state_feature:
@@ -460,10 +477,11 @@ class RagDiffPolicy(PreTrainedPolicy):
         def cost(x0: Tensor, repeats: int = 1) -> Tensor:
             actions = self.stats.unnormalize(x0, ACTION)[:, n_past:]
             forces = None
-            if self.force_head is not None and lambdas["lambda_force"] and \
-                    any(p is not None and p.force_threshold for p in preferences):
+            force_fn = self._step_force_chunk_fn if g.value_force_model == "h_phi" else self._force_fn
+            if (self.step_force_head if g.value_force_model == "h_phi" else self.force_head) is not None \
+                    and lambdas["lambda_force"] and any(p is not None and p.force_threshold for p in preferences):
                 # clone(): `state` may be an inference-mode tensor (lerobot-eval).
-                forces = self._force_fn(state.clone().repeat_interleave(repeats, 0)[:, None, :])(x0[:, n_past:])
+                forces = force_fn(state.clone().repeat_interleave(repeats, 0)[:, None, :])(x0[:, n_past:])
             if all(p == preferences[0] for p in preferences) and preferences[0] is not None \
                     and not preferences[0].is_empty:
                 # One preference for the whole batch (the usual case): one vectorised cost.
@@ -575,7 +593,8 @@ class RagDiffPolicy(PreTrainedPolicy):
         replans = "value" in terms and (g.replan_on_force or g.replan_on_predicted_force)
         each_step = "guard" in terms and g.guard_each_step
         for name, used in (("replan_on_predicted_force", replans and g.replan_on_predicted_force),
-                           ("guard_each_step", each_step)):
+                           ("guard_each_step", each_step),
+                           ("value_force_model", "value" in terms and g.value_force_model == "h_phi")):
             if used and self.step_force_head is None:
                 raise ValueError(f"`guidance.{name}` needs a step force model h_phi, which this checkpoint "
                                  "lacks; add one with `lerobot-ragdiff-fit-force --rollouts=N`.")

@@ -523,6 +523,37 @@ def test_replan_on_predicted_force_replans_before_a_planned_action_presses_over_
         assert len(policy._queues["action"]) == (config.n_action_steps - 1 if predicted else left - 2)
 
 
+def test_value_guidance_through_h_phi_reads_each_step_from_the_last_commanded_position():
+    config, policy = step_guard_policy(value_force_model="h_phi")
+    state = torch.tensor([[1.0, 1.0] + [0.0] * 6])  # the tool measured at the top of its range
+    chunk = torch.tensor([[[0.998] * 3, [0.998] * 3, [0.996] * 3]])
+    force = policy._step_force_chunk_fn(state[:, None])(chunk)[0]
+    # step 0: 2 mm below the measured tool; step 1: where step 0 put it; step 2: 2 mm below step 1
+    assert torch.allclose(force, torch.tensor([2.0, 0.0, 2.0]), atol=0.1)
+    from lerobot_ragdiff.preferences import Preference
+
+    cost = policy._cost_fn([Preference(force_threshold=1.0)], state, only="force")
+    x0 = torch.ones(1, config.horizon, 3)  # at the tool: h_phi predicts 0 N at every step
+    assert float(cost(x0)) == 0.0
+    x0[:, config.n_obs_steps] = 0.998  # the first executed step presses 2 N against a limit of 1
+    assert float(cost(x0)) > 0.0
+    x0.requires_grad_(True)
+    cost(x0).sum().backward()
+    assert float(x0.grad[:, config.n_obs_steps, 0]) < 0  # guidance raises the pressing command
+
+
+def test_value_guidance_through_h_phi_needs_a_step_force_model():
+    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
+                         sampler="value", guidance=GuidanceConfig(value_force_model="h_phi",
+                                                                  preference={"force_threshold": 3.0}))
+    policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()
+    window = {"observation.state": torch.zeros(1, 2, 2), "observation.environment_state": torch.zeros(1, 2, 6)}
+    with pytest.raises(ValueError, match="value_force_model` needs a step force model"):
+        policy.chunk_guidance(window)
+    with pytest.raises(ValueError, match="value_force_model"):
+        GuidanceConfig(value_force_model="transition").validate()
+
+
 @pytest.mark.parametrize("fraction", [1.0, 0.5])
 def test_replan_on_predicted_force_replans_at_a_fraction_of_the_limit(fraction):
     config, policy = step_guard_policy(replan_on_predicted_force=True, replan_force_fraction=fraction)
