@@ -93,8 +93,12 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # The guardrail projecting to a fraction of the limit, a margin for h_phi's error (run W's base, DP
     # 0.23 / 0.50): 0.22 / 0.25 at 1, 0.20 / 0.20 at 0.85, 0.21 / 0.19 at 0.7, 0.19 / 0.15 at 0.5 and
     # 0.15 / 0.15 at 0.3.
+    # Value guidance's force term through h_phi (`value_force_model`; g_phi's transition model does not
+    # move this base): RAG-Diff 0.27 / 0.25, 0.28 / 0.22, 0.25 / 0.20 and 0.20 / 0.23 at value_scale
+    # 0.15 / 0.3 / 0.5 / 1, against 0.21 / 0.37 through g_phi; the guardrail 0.25 / 0.17 at 0.3.
     "pusht_constrained": {"attn_scale": 0.0, "replan_on_predicted_force": True, "guard_each_step": True,
-                          "guard_iters": 12, "guard_max_step": 0.03, "guard_force_fraction": 0.7},
+                          "guard_iters": 12, "guard_max_step": 0.03, "guard_force_fraction": 0.7,
+                          "value_force_model": "h_phi"},
     # Chosen on run E's 4,000-step base (80 validation episodes): every point tried cost some success,
     # the light ones alike (0.65-0.66 against DP's 0.71), and value 0.1 lowered the force rate most.
     # The afford cost is in m^2 (depth inside the patch, squared): 1 cm inside costs 1e-4 per step where
@@ -169,7 +173,7 @@ EVAL_N_ACTION_STEPS: dict[str, int] = {task: 15 for task in CAREGIVING_TASKS}
 
 
 # The guidance settings that read the step force model h_phi (STEP_FIT_TASKS' fitted checkpoints).
-STEP_FORCE_SETTINGS = ("replan_on_predicted_force", "guard_each_step")
+STEP_FORCE_SETTINGS = ("replan_on_predicted_force", "guard_each_step", "value_force_model")
 
 
 def eval_overrides(task: str, checkpoint: Path | None = None) -> dict[str, float | str | int]:
