@@ -542,18 +542,6 @@ def test_value_guidance_through_h_phi_reads_each_step_from_the_last_commanded_po
     assert float(x0.grad[:, config.n_obs_steps, 0]) < 0  # guidance raises the pressing command
 
 
-def test_value_guidance_through_h_phi_needs_a_step_force_model():
-    config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
-                         sampler="value", guidance=GuidanceConfig(value_force_model="h_phi",
-                                                                  preference={"force_threshold": 3.0}))
-    policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()
-    window = {"observation.state": torch.zeros(1, 2, 2), "observation.environment_state": torch.zeros(1, 2, 6)}
-    with pytest.raises(ValueError, match="value_force_model` needs a step force model"):
-        policy.chunk_guidance(window)
-    with pytest.raises(ValueError, match="value_force_model"):
-        GuidanceConfig(value_force_model="transition").validate()
-
-
 @pytest.mark.parametrize("fraction", [1.0, 0.5])
 def test_replan_on_predicted_force_replans_at_a_fraction_of_the_limit(fraction):
     config, policy = step_guard_policy(replan_on_predicted_force=True, replan_force_fraction=fraction)
@@ -589,13 +577,15 @@ def test_h_phi_state_is_built_only_where_a_force_check_reads_it(sampler, monkeyp
     assert len(built) == (1 if sampler == "value" else 0)
 
 
-def test_replan_on_predicted_force_needs_a_step_force_model():
+@pytest.mark.parametrize("name,setting,bad", [("replan_on_predicted_force", True, "yes"),
+                                               ("value_force_model", "h_phi", "transition")])
+def test_settings_reading_h_phi_need_a_step_force_model(name, setting, bad):
     config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
-                         sampler="value", guidance=GuidanceConfig(replan_on_predicted_force=True,
+                         sampler="value", guidance=GuidanceConfig(**{name: setting},
                                                                   preference={"force_threshold": 3.0}))
     policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()
     window = {"observation.state": torch.zeros(1, 2, 2), "observation.environment_state": torch.zeros(1, 2, 6)}
-    with pytest.raises(ValueError, match="replan_on_predicted_force` needs a step force model"):
+    with pytest.raises(ValueError, match=f"{name}` needs a step force model"):
         policy.chunk_guidance(window)
-    with pytest.raises(ValueError, match="replan_on_predicted_force"):
-        GuidanceConfig(replan_on_predicted_force="yes").validate()
+    with pytest.raises(ValueError, match=name):
+        GuidanceConfig(**{name: bad}).validate()
