@@ -314,8 +314,11 @@ class RagDiffPolicy(PreTrainedPolicy):
     def _step_force_fn(self, state: Tensor):
         """h_phi as the replan check and the per-step guardrail use it: normalised actions (..., A) ->
         predicted force in physical units (...), given normalised state features (..., F)."""
-        return lambda action: self.stats.unnormalize(
-            self.step_force_head(*self._step_force_inputs(state, action)).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+        return self._in_physical_units(lambda action: self.step_force_head(*self._step_force_inputs(state, action)))
+
+    def _in_physical_units(self, normalised):
+        """A force model's normalised prediction (...) as a force in physical units (...)."""
+        return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
 
     def _step_guard(self, action: Tensor, state: Tensor) -> Tensor:
         """The per-step guardrail (`guidance.guard_each_step`): each sample's normalised action (B, A)
@@ -361,7 +364,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 s[..., dims] = self.stats.unnormalize(x, ACTION)[..., commanded]
                 return self.force_head(*self._contact_inputs(self.stats.normalize(s, OBS_STATE), env))
 
-        return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+        return self._in_physical_units(normalised)
 
     def _step_force_chunk_fn(self, state: Tensor):
         """h_phi over a chunk (`guidance.value_force_model="h_phi"`): normalised chunk (B, T, A) ->
@@ -378,7 +381,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             s = torch.cat([self.stats.normalize(robot, OBS_STATE), s[..., n_state:]], dim=-1)
             return self.step_force_head(*self._step_force_inputs(s, x))
 
-        return lambda x: self.stats.unnormalize(normalised(x).unsqueeze(-1), OBS_FORCE).squeeze(-1)
+        return self._in_physical_units(normalised)
 
     def _state_feature_dim(self) -> int:
         dim = self.config.robot_state_feature.shape[0]
@@ -473,13 +476,14 @@ class RagDiffPolicy(PreTrainedPolicy):
         `only` keeps one of its terms (VALUE_TERMS), lambda_i J_i."""
         g, n_past = self.config.guidance, self.config.n_obs_steps - 1
         lambdas = {f"lambda_{t}": getattr(g, f"lambda_{t}") if only in (None, t) else 0.0 for t in VALUE_TERMS}
+        head, force_fn = ((self.step_force_head, self._step_force_chunk_fn) if g.value_force_model == "h_phi"
+                          else (self.force_head, self._force_fn))
 
         def cost(x0: Tensor, repeats: int = 1) -> Tensor:
             actions = self.stats.unnormalize(x0, ACTION)[:, n_past:]
             forces = None
-            force_fn = self._step_force_chunk_fn if g.value_force_model == "h_phi" else self._force_fn
-            if (self.step_force_head if g.value_force_model == "h_phi" else self.force_head) is not None \
-                    and lambdas["lambda_force"] and any(p is not None and p.force_threshold for p in preferences):
+            if head is not None and lambdas["lambda_force"] and \
+                    any(p is not None and p.force_threshold for p in preferences):
                 # clone(): `state` may be an inference-mode tensor (lerobot-eval).
                 forces = force_fn(state.clone().repeat_interleave(repeats, 0)[:, None, :])(x0[:, n_past:])
             if all(p == preferences[0] for p in preferences) and preferences[0] is not None \
