@@ -530,8 +530,6 @@ def test_value_guidance_through_h_phi_reads_each_step_from_the_last_commanded_po
     force = policy._step_force_chunk_fn(state[:, None])(chunk)[0]
     # step 0: 2 mm below the measured tool; step 1: where step 0 put it; step 2: 2 mm below step 1
     assert torch.allclose(force, torch.tensor([2.0, 0.0, 2.0]), atol=0.1)
-    from lerobot_ragdiff.preferences import Preference
-
     cost = policy._cost_fn([Preference(force_threshold=1.0)], state, only="force")
     x0 = torch.ones(1, config.horizon, 3)  # at the tool: h_phi predicts 0 N at every step
     assert float(cost(x0)) == 0.0

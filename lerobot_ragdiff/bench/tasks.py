@@ -247,8 +247,8 @@ BUDGETS = {
     # episodes) in run E, ShelfCleaning's and Serving's in run H, DrinkFetching's (8,000 steps) in run I.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos. Q1 has 50 episodes (20 before run Z): at 20 a success rate's standard error is up
-    # to 0.11 and a paired difference's about 0.15, so "at least DP's success" could not be told from
-    # one episode's luck (docs, run Z). Seeds 1000-1049 hold the earlier runs' 1000-1019.
+    # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
+    # not be told from one episode's luck (docs, run Z). Seeds 1000-1049 hold the earlier runs' 1000-1019.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
                    force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
