@@ -12,7 +12,8 @@ was chosen.
 are 2000+) and prints the force-violation rate after the change in trial 1 and in trials 2-3.
 `--overrides` are policy config overrides applied on top of the task's EVAL_N_ACTION_STEPS and
 GUIDANCE_SCALES (pass `--defaults` to start from the checkpoint's own scales instead). Prints one line
-per mode.
+per mode; `--output=FILE.json` also writes each episode's scalar figures per mode (for paired
+comparisons: every mode samples an episode from the same noise).
 """
 
 from __future__ import annotations
@@ -49,6 +50,8 @@ def main() -> None:
     parser.add_argument("--protocol", choices=("q1", "q2", "language"), default="q1")
     parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
     parser.add_argument("--defaults", action="store_true", help="ignore the task's GUIDANCE_SCALES")
+    parser.add_argument("--output", type=Path, default=None,
+                        help="a JSON file for each episode's scalar figures, per mode (overwritten)")
     args = parser.parse_args()
 
     task = tasks.parse_tasks(args.task)[0]
@@ -72,6 +75,7 @@ def main() -> None:
     first = Q2_VALIDATION_SEED if args.protocol == "q2" else VALIDATION_SEED
     seeds = range(first, first + args.episodes)
     run = protocols.RUNNERS[args.protocol]
+    written: dict[str, dict] = {}
     unit = "users" if args.protocol == "q2" else "episodes"
     for mode in modes:
         start = time.time()
@@ -84,11 +88,16 @@ def main() -> None:
         else:
             mean = {k: float(np.mean([e[k] for e in episodes]))
                     for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
-            figures = (f"success {mean['success']:.2f}  force {mean['force_violation_rate']:.2f}  "
+            figures = (f"success {mean['success']:.3f}  force {mean['force_violation_rate']:.2f}  "
                        f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}")
         print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task, pipeline.checkpoint) | overrides)}: "
               f"{figures}  ({args.episodes} {unit}, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
               flush=True)
+        if args.output is not None:  # scalars only: the trajectories would make it megabytes
+            written[mode] = {"overrides": tasks.eval_overrides(task, pipeline.checkpoint) | overrides,
+                             "episodes": [{k: v for k, v in e.items() if not isinstance(v, (list, dict))}
+                                          for e in episodes]}
+            args.output.write_text(json.dumps({"task": task, "protocol": args.protocol, "modes": written}, indent=1))
 
 
 if __name__ == "__main__":

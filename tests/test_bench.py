@@ -277,7 +277,7 @@ def test_a_cell_is_done_only_with_the_settings_it_was_computed_with(tmp_path):
 
     full = settings()
     assert full["episodes"] == BUDGETS["full"].q1_episodes and full["checkpoint"] and "memory" not in full
-    assert full["overrides"]["guidance.value_term_weights"] == {"force": 0.1}  # the task's scales
+    assert full["overrides"]["guidance.value_term_weights"] == GUIDANCE_SCALES["BedBathing-v0"]["value_term_weights"]
     store = CellStore(tmp_path / "bench")
     store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "dp", "episodes": [], "settings": full})
     assert store.has("BedBathing-v0", "q1", "dp", full) and store.has("BedBathing-v0", "q1", "dp")

@@ -120,8 +120,10 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # guardrail reads these two. Replanning also where h_phi predicts the next action to press over the
     # limit (replan_on_predicted_force): RAG-Diff 0.72 / 0.22 -> 0.71 / 0.12, the guardrail 0.70 / 0.09.
     # With those, attn_scale 0.3 still cost success: 0.55 / 0.13 / 0.02 against 0.71 / 0.12 / 0.03 at 0.
+    # On run Y's base (120 episodes, DP 0.733 / 0.34 / 0.08) force weights 0.1 / 0.15 / 0.2 gave 0.675 /
+    # 0.13, 0.675 / 0.11 and 0.642 / 0.09 (afford 0.03): 0.15, the highest success with the lower rates.
     "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
-                      "value_term_weights": {"force": 0.1}, "replan_on_force": True,
+                      "value_term_weights": {"force": 0.15}, "replan_on_force": True,
                       "replan_on_predicted_force": True, "guard_each_step": True, "guard_iters": 12},
     # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
     # weighted as BedBathing's (its cost is in m^2 too), value 0.1 kept DP's success (0.80) and lowered
@@ -133,7 +135,9 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 0.79 / 0.50 / 0.20) force weights 0.33 / 0.4 gave 0.75 / 0.76 success, force 0.29 / 0.26. With
     # g_phi anchored to the shelf (run R; DP 0.78 / 0.46 / 0.19) 0.25 / 0.4 / 0.6 gave 0.70 / 0.75 /
     # 0.72 success, force 0.28 / 0.19 / 0.16: 0.4 kept. Replanning at a measured excess (replan_on_force)
-    # cost success here (0.66 / 0.20 against 0.75 / 0.19), so it stays off.
+    # cost success here (0.66 / 0.20 against 0.75 / 0.19), so it stays off. On run Z's base (120 episodes,
+    # DP 0.73 / 0.51 / 0.22) 0.4 / 0.5 / 0.6 gave 0.70 / 0.22 / 0.09, 0.68 / 0.19 / 0.09 and 0.66 / 0.17 /
+    # 0.10, and 0.4 with the afford term weighted 2 0.66 / 0.14 / 0.08: 0.4 kept, the highest success.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
                          "value_term_weights": {"force": 0.4}},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
