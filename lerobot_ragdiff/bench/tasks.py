@@ -137,9 +137,12 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 0.72 success, force 0.28 / 0.19 / 0.16: 0.4 kept. Replanning at a measured excess (replan_on_force)
     # cost success here (0.66 / 0.20 against 0.75 / 0.19), so it stays off. On run Z's base (120 episodes,
     # DP 0.73 / 0.51 / 0.22) 0.4 / 0.5 / 0.6 gave 0.70 / 0.22 / 0.09, 0.68 / 0.19 / 0.09 and 0.66 / 0.17 /
-    # 0.10, and 0.4 with the afford term weighted 2 0.66 / 0.14 / 0.08: 0.4 kept, the highest success.
+    # 0.10, and 0.4 with the afford term weighted 2 0.66 / 0.14 / 0.08. At 0.4 the value schedule
+    # linear_late / constant / cosine_late / linear_early gave 0.70 / 0.22 / 0.09, 0.70 / 0.19 / 0.08,
+    # 0.70 / 0.20 / 0.09 and 0.73 / 0.48 / 0.20 (early guidance barely acts). Constant meets the two
+    # rate targets on these episodes (0.38x / 0.35x) at the highest success of the points that do.
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
-                         "value_term_weights": {"force": 0.4}},
+                         "value_term_weights": {"force": 0.4}, "value_schedule": "constant"},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
     # LeRobot does): RAG-Diff 0.79 / 0.81 / 0.79 / 0.68 / 0.51 at attn_scale 0.3 / 0.5 / 0.75 / 1 / 1.5,
     # DP 0.71. Value guidance keeps the default 0.3.
