@@ -140,7 +140,8 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 0.10, and 0.4 with the afford term weighted 2 0.66 / 0.14 / 0.08. At 0.4 the value schedule
     # linear_late / constant / cosine_late / linear_early gave 0.70 / 0.22 / 0.09, 0.70 / 0.19 / 0.08,
     # 0.70 / 0.20 / 0.09 and 0.73 / 0.48 / 0.20 (early guidance barely acts). Constant meets the two
-    # rate targets on these episodes (0.38x / 0.35x) at the highest success of the points that do.
+    # rate targets on these episodes (0.38x / 0.35x) at the highest success of the points that do, with
+    # the lowest rates (docs, run AA: the rule read as the targets are).
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
                          "value_term_weights": {"force": 0.4}, "value_schedule": "constant"},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
