@@ -75,6 +75,7 @@ def main() -> None:
     first = Q2_VALIDATION_SEED if args.protocol == "q2" else VALIDATION_SEED
     seeds = range(first, first + args.episodes)
     run = protocols.RUNNERS[args.protocol]
+    applied = tasks.eval_overrides(task, pipeline.checkpoint) | overrides  # what every mode runs with
     written: dict[str, dict] = {}
     unit = "users" if args.protocol == "q2" else "episodes"
     for mode in modes:
@@ -90,11 +91,11 @@ def main() -> None:
                     for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
             figures = (f"success {mean['success']:.3f}  force {mean['force_violation_rate']:.2f}  "
                        f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}")
-        print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(tasks.eval_overrides(task, pipeline.checkpoint) | overrides)}: "
+        print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(applied)}: "
               f"{figures}  ({args.episodes} {unit}, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
               flush=True)
         if args.output is not None:  # scalars only: the trajectories would make it megabytes
-            written[mode] = {"overrides": tasks.eval_overrides(task, pipeline.checkpoint) | overrides,
+            written[mode] = {"overrides": applied,
                              "episodes": [{k: v for k, v in e.items() if not isinstance(v, (list, dict))}
                                           for e in episodes]}
             args.output.write_text(json.dumps({"task": task, "protocol": args.protocol, "modes": written}, indent=1))
