@@ -7,7 +7,9 @@ was chosen.
         --run=outputs/bench_full --modes=dp,ragdiff --episodes=12 \
         --overrides='{"guidance.attn_scale": 0.3, "guidance.value_scale": 0.1}'
 
-`--protocol=language` (DrinkFetching) runs the language protocol on the same seeds instead of Q1.
+`--first_seed` starts another block of validation episodes (refused where it would reach the
+benchmark's seeds). `--protocol=language` (DrinkFetching) runs the language protocol on the same seeds
+instead of Q1.
 `--protocol=q2` runs Q2's three trials for `--episodes` users on seeds 6000+ (the benchmark's Q2 users
 are 2000+) and prints the force-violation rate after the change in trial 1 and in trials 2-3.
 `--overrides` are policy config overrides applied on top of the task's EVAL_N_ACTION_STEPS and
@@ -35,6 +37,8 @@ from lerobot_ragdiff.bench.pipeline import TaskPipeline  # noqa: E402
 
 VALIDATION_SEED = 5000
 Q2_VALIDATION_SEED = 6000
+# The benchmark draws Q1 episodes from 1000, Q2 users from 2000 and language episodes from 3000.
+BENCHMARK_SEEDS = range(protocols.Q1_SEED, protocols.LANGUAGE_SEED + 1000)
 
 
 def main() -> None:
@@ -47,6 +51,9 @@ def main() -> None:
                              "(e.g. an intermediate one, checkpoints/002000/pretrained_model)")
     parser.add_argument("--modes", default="dp,ragdiff")
     parser.add_argument("--episodes", type=int, default=12, help="episodes (Q2: users, three trials each)")
+    parser.add_argument("--first_seed", type=int, default=None,
+                        help=f"first env seed (default {VALIDATION_SEED}, Q2 {Q2_VALIDATION_SEED}): a fresh block of "
+                             f"validation episodes; it must stay clear of the benchmark's seeds (1000-3999)")
     parser.add_argument("--protocol", choices=("q1", "q2", "language"), default="q1")
     parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
     parser.add_argument("--defaults", action="store_true", help="ignore the task's GUIDANCE_SCALES")
@@ -59,6 +66,11 @@ def main() -> None:
     overrides = json.loads(args.overrides)
     if not isinstance(overrides, dict):
         raise SystemExit(f"--overrides must be a JSON object, got {args.overrides!r}")
+    first = args.first_seed if args.first_seed is not None else (
+        Q2_VALIDATION_SEED if args.protocol == "q2" else VALIDATION_SEED)
+    if first < BENCHMARK_SEEDS.stop and first + args.episodes > BENCHMARK_SEEDS.start:
+        raise SystemExit(f"--first_seed={first} with {args.episodes} episodes overlaps the benchmark's seeds "
+                         f"{BENCHMARK_SEEDS.start}-{BENCHMARK_SEEDS.stop - 1}; tuning must not see them")
     pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run, checkpoint=args.checkpoint)
     if not (pipeline.checkpoint / "config.json").exists():
         raise SystemExit(f"No checkpoint for {task} at {pipeline.checkpoint} (no config.json there)")
@@ -72,7 +84,6 @@ def main() -> None:
         raise SystemExit(f"{task} has no Q2 (its users have no force limit)")
     budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes, q2_users=args.episodes,
                                  language_episodes=args.episodes)
-    first = Q2_VALIDATION_SEED if args.protocol == "q2" else VALIDATION_SEED
     seeds = range(first, first + args.episodes)
     run = protocols.RUNNERS[args.protocol]
     applied = tasks.eval_overrides(task, pipeline.checkpoint) | overrides  # what every mode runs with

@@ -455,3 +455,22 @@ def test_q2_runs_the_users_it_is_given_with_overrides():
     with pytest.raises(ValueError, match="memory.force_limit_fro"):
         protocols.run_q2(PUSHT, "ragdiff", assets / "checkpoint", assets / "prefmem", budget,
                          first_seed=6000, **{"memory.force_limit_fro": "strictest"})
+
+
+@pytest.mark.parametrize("flags", [["--first_seed=990", "--episodes=20"], ["--first_seed=3999"]])
+def test_validation_refuses_seeds_that_reach_the_benchmarks(flags, tmp_path, monkeypatch):
+    """Tuning on the benchmark's own episodes is what validation exists to avoid: a --first_seed block
+    that overlaps seeds 1000-3999 is refused before anything is loaded."""
+    import importlib.util
+
+    script = Path(__file__).parents[1] / "benchmarks" / "bench_validation.py"
+    spec = importlib.util.spec_from_file_location("bench_validation", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr("sys.argv", ["bench_validation.py", "--task=Serving", f"--run={tmp_path}", *flags])
+    with pytest.raises(SystemExit, match="overlaps the benchmark's seeds 1000-3999"):
+        module.main()
+    monkeypatch.setattr("sys.argv", ["bench_validation.py", "--task=Serving", f"--run={tmp_path}",
+                                     "--first_seed=4000", "--episodes=20"])
+    with pytest.raises(SystemExit, match="No checkpoint"):  # a clear block gets past the check
+        module.main()
