@@ -36,6 +36,11 @@ class GuidanceConfig:
             clean-chunk estimate moves by -w_value * grad J (in normalised action units) per step.
         lambda_force / lambda_afford / lambda_goal: weights of the value functions (eq. 12).
         margin: safety margin m of the afford cost (eq. 10), in action units.
+        force_floor: None (default), or a force (the env's unit) under the user's limit that value
+            guidance also holds predicted contact forces above (our addition, not the paper's): where a
+            chunk step's predicted force lies between half the floor and the floor, the force term
+            costs the shortfall squared, so a wiping tool kept under the limit keeps pressing instead of
+            lifting off. Steps predicted out of contact are left alone.
         grad_clip: per-sample norm bound of grad J (normalised action units), so no scale produces NaN.
         value_term_weights: None (default): grad J is clipped as a whole. A mapping {"force": w_F,
             "afford": w_A, "goal": w_G} (terms not named weigh 1): each term's gradient, of lambda_i J_i,
@@ -105,6 +110,7 @@ class GuidanceConfig:
     lambda_afford: float = 1.0
     lambda_goal: float = 1.0
     margin: float = 0.0
+    force_floor: float | None = None
     grad_clip: float = 1.0
     value_term_weights: dict | None = None
     cg_scale: float = 1.0
@@ -141,6 +147,10 @@ class GuidanceConfig:
                     or not 0 <= weight < float("inf"):
                 raise ValueError(f"`guidance.value_term_weights` maps terms {VALUE_TERMS} to finite weights >= 0. "
                                  f"Got {term!r}: {weight!r}.")
+        if self.force_floor is not None and (isinstance(self.force_floor, bool) or not isinstance(
+                self.force_floor, (int, float)) or not 0 < self.force_floor < float("inf")):
+            raise ValueError(f"`guidance.force_floor` must be a positive, finite force (or None). "
+                             f"Got {self.force_floor!r}.")
         if not self.grad_clip > 0:
             raise ValueError(f"`guidance.grad_clip` must be > 0. Got {self.grad_clip}.")
         if self.sr_samples < 1:

@@ -86,9 +86,18 @@ def avoid_sdf(regions: tuple[Region, ...], points: Tensor) -> Tensor:
 
 # --- value functions (per sample, summed over the horizon) ------------------------------------------
 
-def force_cost(forces: Tensor, threshold: float) -> Tensor:
-    """J_force = sum_tau max(0, f_tau - F_th)^2 (paper eq. 9); forces (B, T) -> (B,)."""
-    return torch.clamp(forces - threshold, min=0.0).pow(2).sum(-1)
+def force_cost(forces: Tensor, threshold: float, floor: float | None = None) -> Tensor:
+    """J_force = sum_tau max(0, f_tau - F_th)^2 (paper eq. 9); forces (B, T) -> (B,).
+
+    `floor` (our addition, not the paper's) also costs sum_tau max(0, F_floor - f_tau)^2 over the
+    steps predicted in contact (f_tau >= F_floor / 2), so that a wiping tool kept under the limit is
+    held pressing rather than lifted off; steps out of contact (approach, between strokes) cost
+    nothing. It applies only where it lies under the limit."""
+    cost = torch.clamp(forces - threshold, min=0.0).pow(2).sum(-1)
+    if floor is not None and floor < threshold:
+        in_contact = forces >= 0.5 * floor
+        cost = cost + (torch.clamp(floor - forces, min=0.0).pow(2) * in_contact).sum(-1)
+    return cost
 
 
 def afford_cost(positions: Tensor, regions: tuple[Region, ...], margin: float) -> Tensor:
@@ -112,12 +121,14 @@ def preference_cost(
     lambda_afford: float,
     lambda_goal: float,
     margin: float,
+    force_floor: float | None = None,
 ) -> Tensor:
     """J = lambda_F J_force + lambda_A J_afford + lambda_S J_goal (paper eq. 12), for one preference
-    applied to a batch of chunks (B, T, dim); terms whose preference field is unset are zero."""
+    applied to a batch of chunks (B, T, dim); terms whose preference field is unset are zero.
+    `force_floor`: J_force's contact floor (force_cost)."""
     total = positions.new_zeros(positions.shape[0])
     if preference.force_threshold is not None and forces is not None and lambda_force:
-        total = total + lambda_force * force_cost(forces, preference.force_threshold)
+        total = total + lambda_force * force_cost(forces, preference.force_threshold, force_floor)
     if preference.regions and lambda_afford:
         total = total + lambda_afford * afford_cost(positions, preference.regions, margin)
     if preference.goal is not None and lambda_goal:

@@ -492,7 +492,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 pref = preferences[0]
                 dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
                 return preference_cost(pref, actions[..., self._position_dims(dim)], forces, margin=g.margin,
-                                       **lambdas)
+                                       force_floor=g.force_floor, **lambdas)
             parts = []
             for i, pref in enumerate(preferences):
                 rows = slice(i * repeats, (i + 1) * repeats)
@@ -502,7 +502,7 @@ class RagDiffPolicy(PreTrainedPolicy):
                 dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
                 positions = actions[rows][..., self._position_dims(dim)]
                 parts.append(preference_cost(pref, positions, None if forces is None else forces[rows],
-                                             margin=g.margin, **lambdas))
+                                             margin=g.margin, force_floor=g.force_floor, **lambdas))
             return torch.cat(parts)
 
         return cost

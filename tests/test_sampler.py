@@ -121,6 +121,20 @@ def test_force_and_goal_gradients_match_finite_differences():
     assert grad.abs().max() == 0
 
 
+def test_force_floor_holds_predicted_contact_up_and_leaves_the_rest_alone():
+    """The contact floor costs a predicted force between half the floor and the floor (its gradient
+    asks for more force there), nothing out of contact or inside the band, and the limit's cost as
+    before; a floor at or over the limit is ignored."""
+    forces = torch.tensor([[0.5, 2.0, 3.0, 5.0, 9.0, 12.0]], requires_grad=True)  # floor 4, limit 10
+    cost = force_cost(forces, 10.0, floor=4.0)
+    (grad,) = torch.autograd.grad(cost.sum(), forces)
+    assert cost.item() == pytest.approx((4 - 2) ** 2 + (4 - 3) ** 2 + (12 - 10) ** 2)
+    assert grad[0, 0] == 0 and grad[0, 1] < 0 and grad[0, 2] < 0  # out of contact; short of the floor
+    assert grad[0, 3] == 0 and grad[0, 4] == 0 and grad[0, 5] > 0  # inside the band; over the limit
+    _gradcheck(lambda f: force_cost(f, 10.0, floor=4.0).sum(), torch.tensor([[2.5, 3.5, 11.0]]))
+    torch.testing.assert_close(force_cost(forces, 3.0, floor=4.0), force_cost(forces, 3.0))
+
+
 def test_sdf_values_on_crafted_points():
     p = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.5, 0.0]])
     torch.testing.assert_close(sdf_sphere(p, (0.0, 0.0), 1.0), torch.tensor([-1.0, 1.0, -0.5]))
@@ -295,6 +309,31 @@ def test_contact_force_model_is_read_at_the_commanded_positions():
     torch.testing.assert_close(moved._force_fn(torch.zeros(1, 1, 8))(x), torch.tensor([[1.0, 2.0]]))
 
 
+def test_value_cost_applies_the_configured_force_floor():
+    # g_phi as above: the predicted force is the commanded first coordinate, in physical units.
+    head = torch.nn.Linear(2 + 6, 1)
+    with torch.no_grad():
+        head.weight.zero_()
+        head.weight[0, 0] = 1.0
+        head.bias.zero_()
+    commanded = torch.tensor([[[0.5, 4.0, 1.0], [3.0, 0.0, 2.0]]])
+    costs = {}
+    for floor in (None, 4.0):
+        config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[1, 0],
+                             guidance=GuidanceConfig(force_floor=floor))
+        policy = RagDiffPolicy(config, dataset_stats=force_stats(action_lo=-2.0, action_hi=8.0))
+        policy.force_head.net = head
+        x = policy.stats.normalize(commanded, "action")
+        n_past = config.n_obs_steps - 1
+        forces = commanded[0, n_past:, 0]
+        cost = policy._cost_fn([Preference(force_threshold=4.5)], torch.zeros(1, 8))(x)
+        costs[floor] = cost.item()
+        expected = force_cost(forces[None], 4.5, floor).item()
+        assert cost.item() == pytest.approx(expected)
+    # The step commanded to 3 N lies in contact (>= 2 N) and under the 4 N floor: it costs only with it.
+    assert costs[None] == 0 and costs[4.0] == pytest.approx(1.0)
+
+
 def test_aux_lr_puts_the_heads_in_their_own_param_group():
     config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[0, 1],
                          aux_lr=1e-3, guidance=GuidanceConfig(train_constraint={"force_threshold": 2}))
@@ -370,7 +409,8 @@ def test_bad_force_model_config_is_a_clear_error():
 def test_bad_guidance_config_names_the_field():
     for overrides, field in (({"value_scale": -1.0}, "value_scale"), ({"attn_schedule": "zigzag"}, "attn_schedule"),
                              ({"grad_clip": 0.0}, "grad_clip"), ({"value_window": (0.8, 0.2)}, "value_window"),
-                             ({"train_constraint": {"force_threshold": -3}}, "train_constraint")):
+                             ({"train_constraint": {"force_threshold": -3}}, "train_constraint"),
+                             ({"force_floor": -2.0}, "force_floor"), ({"force_floor": float("nan")}, "force_floor")):
         with pytest.raises(ValueError, match=field):
             RagDiffConfig(device="cpu", guidance=GuidanceConfig(**overrides))
     with pytest.raises(ValueError, match="sampler"):
