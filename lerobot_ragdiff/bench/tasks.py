@@ -122,7 +122,11 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # With those, attn_scale 0.3 still cost success: 0.55 / 0.13 / 0.02 against 0.71 / 0.12 / 0.03 at 0.
     # On run Y's base (120 episodes, DP 0.733 / 0.34 / 0.08) force weights 0.1 / 0.15 / 0.2 gave 0.675 /
     # 0.13, 0.675 / 0.11 and 0.642 / 0.09 (afford 0.03): 0.15, the highest success with the lower rates.
-    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
+    # A contact floor in the force term (force_floor; 240 episodes, DP 0.729 / 0.34 / 0.09, no floor 0.642 /
+    # 0.12 / 0.03): 3 / 5 / 8 N gave 0.675 / 0.11, 0.679 / 0.12 and 0.667 / 0.12, 5 N with force weight
+    # 0.1 0.671 / 0.14: 5 N, the highest success. On 240 fresh episodes (seeds 5240-5479) 0.662 / 0.13
+    # against DP's 0.633 / 0.35 and no floor's 0.604 / 0.14 (docs, run AB).
+    "BedBathing-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0, "force_floor": 5.0,
                       "value_term_weights": {"force": 0.15}, "replan_on_force": True,
                       "replan_on_predicted_force": True, "guard_each_step": True, "guard_iters": 12},
     # ShelfCleaning (run H's base, 80 validation episodes): I-Atten cost success. With the afford term
