@@ -53,7 +53,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=12, help="episodes (Q2: users, three trials each)")
     parser.add_argument("--first_seed", type=int, default=None,
                         help=f"first env seed (default {VALIDATION_SEED}, Q2 {Q2_VALIDATION_SEED}): a fresh block of "
-                             f"validation episodes; it must stay clear of the benchmark's seeds (1000-3999)")
+                             f"validation episodes; it must stay clear of the benchmark's seeds "
+                             f"({BENCHMARK_SEEDS.start}-{BENCHMARK_SEEDS.stop - 1})")
     parser.add_argument("--protocol", choices=("q1", "q2", "language"), default="q1")
     parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
     parser.add_argument("--defaults", action="store_true", help="ignore the task's GUIDANCE_SCALES")
