@@ -278,6 +278,16 @@ def test_auxiliary_losses_leave_the_denoisers_gradients_untouched(force_model):
     assert [n for n, p in policy.named_parameters() if p.grad is None] == []
 
 
+def first_position_head() -> torch.nn.Linear:
+    """A g_phi net (2 position + 6 env features) whose force is its first position feature."""
+    head = torch.nn.Linear(2 + 6, 1)
+    with torch.no_grad():
+        head.weight.zero_()
+        head.weight[0, 0] = 1.0
+        head.bias.zero_()
+    return head
+
+
 def test_contact_force_model_is_read_at_the_commanded_positions():
     # Actions and states are normalised with different ranges; g_phi here reads the first position
     # coordinate in the state's normalisation, so its force in physical units is the commanded
@@ -285,11 +295,7 @@ def test_contact_force_model_is_read_at_the_commanded_positions():
     config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[1, 0])
     policy = RagDiffPolicy(config, dataset_stats=force_stats(action_lo=-2.0, action_hi=8.0))
     assert isinstance(policy.force_head, ContactForceModel)
-    head = torch.nn.Linear(2 + 6, 1)
-    with torch.no_grad():
-        head.weight.zero_()
-        head.weight[0, 0] = 1.0  # position feature 0 = state dim 1, commanded by action dim 0
-        head.bias.zero_()
+    head = first_position_head()  # position feature 0 = state dim 1, commanded by action dim 0
     policy.force_head.net = head
     commanded = torch.tensor([[[0.5, 4.0, 1.0], [3.0, 0.0, 2.0]]])  # physical, (1, T=2, 3)
     x = policy.stats.normalize(commanded, "action")
@@ -311,11 +317,7 @@ def test_contact_force_model_is_read_at_the_commanded_positions():
 
 def test_value_cost_applies_the_configured_force_floor():
     # g_phi as above: the predicted force is the commanded first coordinate, in physical units.
-    head = torch.nn.Linear(2 + 6, 1)
-    with torch.no_grad():
-        head.weight.zero_()
-        head.weight[0, 0] = 1.0
-        head.bias.zero_()
+    head = first_position_head()
     commanded = torch.tensor([[[0.5, 4.0, 1.0], [3.0, 0.0, 2.0]]])
     costs = {}
     for floor in (None, 4.0):
