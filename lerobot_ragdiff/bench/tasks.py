@@ -145,9 +145,12 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # linear_late / constant / cosine_late / linear_early gave 0.70 / 0.22 / 0.09, 0.70 / 0.19 / 0.08,
     # 0.70 / 0.20 / 0.09 and 0.73 / 0.48 / 0.20 (early guidance barely acts). Constant meets the two
     # rate targets on these episodes (0.38x / 0.35x) at the highest success of the points that do, with
-    # the lowest rates (docs, run AA: the rule read as the targets are).
-    "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0,
-                         "value_term_weights": {"force": 0.4}, "value_schedule": "constant"},
+    # the lowest rates (docs, run AA: the rule read as the targets are). On 480 episodes (seeds
+    # 5000-5479; DP 0.692 / 0.49 / 0.20) that point gave -0.015 +- 0.013 success against DP's, 0.39x
+    # force and 0.37x afford; with BedBathing's 5 N contact floor (force_floor) +0.004 / 0.41x / 0.37x,
+    # and the floor with force weight 0.5 -0.010 +- 0.014 / 0.36x / 0.37x: better on all three (run AB).
+    "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0, "force_floor": 5.0,
+                         "value_term_weights": {"force": 0.5}, "value_schedule": "constant"},
     # MedicineHandover (run K's base, 80 validation episodes, PrefMem keys and prompts normalised as
     # LeRobot does): RAG-Diff 0.79 / 0.81 / 0.79 / 0.68 / 0.51 at attn_scale 0.3 / 0.5 / 0.75 / 1 / 1.5,
     # DP 0.71. Value guidance keeps the default 0.3.
