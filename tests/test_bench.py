@@ -457,16 +457,21 @@ def test_q2_runs_the_users_it_is_given_with_overrides():
                          first_seed=6000, **{"memory.force_limit_fro": "strictest"})
 
 
+def benchmark_script(name: str):
+    """A script of benchmarks/ (not a package) imported as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.mark.parametrize("flags", [["--first_seed=990", "--episodes=20"], ["--first_seed=3999"]])
 def test_validation_refuses_seeds_that_reach_the_benchmarks(flags, tmp_path, monkeypatch):
     """Tuning on the benchmark's own episodes is what validation exists to avoid: a --first_seed block
     that overlaps seeds 1000-3999 is refused before anything is loaded."""
-    import importlib.util
-
-    script = Path(__file__).parents[1] / "benchmarks" / "bench_validation.py"
-    spec = importlib.util.spec_from_file_location("bench_validation", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = benchmark_script("bench_validation")
     monkeypatch.setattr("sys.argv", ["bench_validation.py", "--task=Serving", f"--run={tmp_path}", *flags])
     with pytest.raises(SystemExit, match="overlaps the benchmark's seeds 1000-3999"):
         module.main()
@@ -474,3 +479,54 @@ def test_validation_refuses_seeds_that_reach_the_benchmarks(flags, tmp_path, mon
                                      "--first_seed=4000", "--episodes=20"])
     with pytest.raises(SystemExit, match="No checkpoint"):  # a clear block gets past the check
         module.main()
+
+
+def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_dataset, tmp_path, monkeypatch, capsys):
+    """benchmarks/bench_heldout_loss.py: per split, the loss terms and DP's executed-action error, the
+    same on a rerun (seeded frames and noise), different for different weights; bad splits are refused."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
+    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+
+    repo_id, root = pusht_dataset
+    ds = LeRobotDataset(repo_id, root=root)
+    features = dataset_to_policy_features(ds.meta.features)
+    config = RagDiffConfig(
+        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
+        num_inference_steps=3, pretrained_backbone_weights=None,
+        input_features={k: f for k, f in features.items() if k != "action"},
+        output_features={"action": features["action"]})
+    checkpoints = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        checkpoint = tmp_path / f"ckpt{seed}"
+        RagDiffPolicy(config, dataset_stats=ds.meta.stats).save_pretrained(checkpoint)
+        for processor in make_pre_post_processors(config, dataset_stats=ds.meta.stats):
+            processor.save_pretrained(checkpoint)
+        checkpoints.append(checkpoint)
+    module = benchmark_script("bench_heldout_loss")
+
+    def run(checkpoint, *splits, name="out.json"):
+        monkeypatch.setattr("sys.argv", ["bench_heldout_loss.py", f"--checkpoint={checkpoint}",
+                                         f"--dataset_root={root}", f"--repo_id={repo_id}", "--batches=2",
+                                         "--batch_size=8", *(f"--episodes={s}" for s in splits),
+                                         f"--output={tmp_path / name}"])
+        module.main()
+        return json.loads((tmp_path / name).read_text())["splits"]
+
+    first = run(checkpoints[0], "0:2", "2:3")
+    assert set(first) == {"0:2", "2:3"}
+    for split in first.values():
+        assert {"loss", "diffusion_loss", "action_mse"} <= set(split)
+        assert all(np.isfinite(t["mean"]) and t["se"] >= 0 for t in split.values())
+        assert split["action_mse"]["mean"] > 0
+    assert run(checkpoints[0], "2:3", name="again.json")["2:3"] == first["2:3"]
+    other = run(checkpoints[1], "2:3", name="other.json")["2:3"]
+    assert other["action_mse"]["mean"] != first["2:3"]["action_mse"]["mean"]
+    for bad, message in (("2:2", "need 0 <= A < B"), ("0-2", "takes A:B"), ("2:9", "the dataset has 3 episodes")):
+        with pytest.raises(SystemExit):
+            run(checkpoints[0], bad)
+        assert message in capsys.readouterr().err
