@@ -101,7 +101,8 @@ def main():
                                  delta_timestamps=delta_timestamps)
         terms = split_losses(policy, preprocessor, dataset, args.batches, args.batch_size, args.seed)
         name = f"{split.start}:{split.stop}"
-        report["splits"][name] = {k: {"mean": statistics.mean(v), "se": statistics.stdev(v) / math.sqrt(len(v))}
+        report["splits"][name] = {k: {"mean": statistics.mean(v), "se": statistics.stdev(v) / math.sqrt(len(v)),
+                                      "batches": v}  # per batch: pair two checkpoints batch by batch
                                   for k, v in terms.items()}
         print(f"episodes {name}: " + "  ".join(f"{k} {s['mean']:.4f} ± {s['se']:.4f}"
                                                for k, s in report["splits"][name].items()))
