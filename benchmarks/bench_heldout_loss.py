@@ -26,6 +26,7 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION
+from tqdm import tqdm
 
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 
@@ -61,7 +62,7 @@ def split_losses(policy, preprocessor, dataset: LeRobotDataset, batches: int, ba
     if len(frames) < batches * batch_size:
         raise ValueError(f"{len(frames)} frames hold fewer than {batches} batches of {batch_size}")
     terms: dict[str, list[float]] = {}
-    for b in range(batches):
+    for b in tqdm(range(batches), desc="batches", leave=False):
         items = [dataset[int(i)] for i in frames[b * batch_size:(b + 1) * batch_size]]
         batch = {k: torch.stack([it[k] for it in items]) for k, v in items[0].items() if isinstance(v, torch.Tensor)}
         batch["task"] = [it["task"] for it in items]
@@ -86,6 +87,8 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, help="a JSON file for the figures (overwritten)")
     args = parser.parse_args()
+    if args.batches < 2 or args.batch_size < 1:
+        parser.error("--batches must be at least 2 (for a standard error) and --batch_size at least 1")
 
     policy = RagDiffPolicy.from_pretrained(args.checkpoint).eval()
     policy.config.sampler = "dp"  # action_mse is the base's, unguided

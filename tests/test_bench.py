@@ -530,3 +530,4 @@ def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_datas
         with pytest.raises(SystemExit):
             run(checkpoints[0], bad)
         assert message in capsys.readouterr().err
+    assert len(first["2:3"]["action_mse"]["batches"]) == 2  # kept per batch, for pairing checkpoints
