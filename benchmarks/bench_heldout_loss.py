@@ -10,8 +10,11 @@ the batches; the policy runs in eval mode (no dropout) without gradients. Every 
 checkpoint draws the same frames from the same episodes and the same diffusion noise and timesteps
 (seeded), so two checkpoints' figures on one split are paired. Beside the loss terms (whose mean over
 uniformly drawn timesteps is dominated by the noisiest ones), `action_mse` is the mean squared error,
-in normalised action units, between a chunk DP samples (`sampler=dp`, seeded noise) and the
-demonstration's actions over the steps a chunk executes. Prints the mean of each figure over the
+in the dataset's action units (the checkpoint's post-processor unnormalises the chunk; PushT: px²)
+averaged over the action dimensions, between a chunk DP samples (`sampler=dp`, seeded noise) and the
+demonstration's actions over the steps a chunk executes. It compares checkpoints whose normalisation
+statistics differ (bases trained on different recordings); the loss terms are in each checkpoint's
+own normalised units. Prints the mean of each figure over the
 batches, ± one standard error.
 """
 
@@ -41,21 +44,21 @@ def episode_range(text: str) -> range:
     return range(start, stop)
 
 
-def executed_action_mse(policy, batch: dict) -> float:
-    """MSE between DP's sampled chunk and the demonstrated actions on the steps a chunk executes
-    (from the last observation step on, as LeRobot's diffusion policy executes), padding left out."""
+def executed_action_mse(policy, postprocessor, batch: dict, actions: torch.Tensor) -> float:
+    """MSE, in the dataset's units, between DP's sampled chunk for the (normalised) `batch` and the
+    demonstrated `actions` on the steps a chunk executes (from the last observation step on, as
+    LeRobot's diffusion policy executes), padding left out."""
     cfg = policy.config
     start = cfg.n_obs_steps - 1
     steps = slice(start, start + cfg.n_action_steps)
     policy.reset()  # an empty queue: predict_action_chunk reads the batch's observation window
-    chunk = policy.predict_action_chunk(batch)
-    target, pad = batch[ACTION][:, steps], batch[f"{ACTION}_is_pad"][:, steps]
-    err = ((chunk - target) ** 2).mean(-1)
-    return float(err[~pad].mean())
+    chunk = postprocessor(policy.predict_action_chunk(batch))
+    err = ((chunk - actions[:, steps]) ** 2).mean(-1)
+    return float(err[~batch[f"{ACTION}_is_pad"][:, steps]].mean())
 
 
 @torch.no_grad()
-def split_losses(policy, preprocessor, dataset: LeRobotDataset, batches: int, batch_size: int,
+def split_losses(policy, preprocessor, postprocessor, dataset: LeRobotDataset, batches: int, batch_size: int,
                  seed: int) -> dict[str, list[float]]:
     """Each loss term of `policy.forward` on `batches` seeded batches of `dataset`'s frames."""
     frames = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))
@@ -66,10 +69,11 @@ def split_losses(policy, preprocessor, dataset: LeRobotDataset, batches: int, ba
         items = [dataset[int(i)] for i in frames[b * batch_size:(b + 1) * batch_size]]
         batch = {k: torch.stack([it[k] for it in items]) for k, v in items[0].items() if isinstance(v, torch.Tensor)}
         batch["task"] = [it["task"] for it in items]
+        actions = batch[ACTION].clone()  # the demonstration, in dataset units
         batch = preprocessor(batch)
         torch.manual_seed(seed + b)  # the same noise and timesteps for every checkpoint
         loss, info = policy.forward(batch)
-        info["action_mse"] = executed_action_mse(policy, batch)
+        info["action_mse"] = executed_action_mse(policy, postprocessor, batch, actions)
         for name, value in {"loss": loss.item(), **info}.items():
             terms.setdefault(name, []).append(float(value))
     return terms
@@ -92,7 +96,7 @@ def main():
 
     policy = RagDiffPolicy.from_pretrained(args.checkpoint).eval()
     policy.config.sampler = "dp"  # action_mse is the base's, unguided
-    preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
     for split in args.episodes:
         if split.stop > meta.total_episodes:
@@ -102,7 +106,7 @@ def main():
     for split in args.episodes:
         dataset = LeRobotDataset(args.repo_id, root=args.dataset_root, episodes=list(split),
                                  delta_timestamps=delta_timestamps)
-        terms = split_losses(policy, preprocessor, dataset, args.batches, args.batch_size, args.seed)
+        terms = split_losses(policy, preprocessor, postprocessor, dataset, args.batches, args.batch_size, args.seed)
         name = f"{split.start}:{split.stop}"
         report["splits"][name] = {k: {"mean": statistics.mean(v), "se": statistics.stdev(v) / math.sqrt(len(v)),
                                       "batches": v}  # per batch: pair two checkpoints batch by batch
