@@ -133,6 +133,22 @@ def tiny_env_state_policy(env_dim: int, env_max: float, force_max: float | None 
     return cfg, RagDiffPolicy(cfg, dataset_stats=stats)
 
 
+def tiny_dataset_policy_config(repo_id: str, root: Path, **overrides):
+    """The dataset at `root` and a 1-layer RagDiffConfig over its features (`overrides` set on it)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
+
+    ds = LeRobotDataset(repo_id, root=root)
+    features = dataset_to_policy_features(ds.meta.features)
+    settings = dict(device="cpu", d_model=32, n_layers=1, n_heads=2, dim_feedforward=64, horizon=8,
+                    n_action_steps=4, num_inference_steps=5, pretrained_backbone_weights=None,
+                    input_features={k: f for k, f in features.items() if k != "action"},
+                    output_features={"action": features["action"]})
+    return ds, RagDiffConfig(**(settings | overrides))
+
+
 @pytest.fixture(scope="session")
 def pusht_dataset(tmp_path_factory) -> tuple[str, Path]:
     root = tmp_path_factory.mktemp("datasets") / "pusht_tiny"

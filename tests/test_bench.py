@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import VENV_BIN, run_cli, tiny_env_state_policy
+from conftest import VENV_BIN, run_cli, tiny_dataset_policy_config, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import (markdown_tables, paired_difference, plot_language, plot_q2, summarise,
@@ -484,21 +484,12 @@ def test_validation_refuses_seeds_that_reach_the_benchmarks(flags, tmp_path, mon
 def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_dataset, tmp_path, monkeypatch, capsys):
     """benchmarks/bench_heldout_loss.py: per split, the loss terms and DP's executed-action error, the
     same on a rerun (seeded frames and noise), different for different weights; bad splits are refused."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
-    from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
     from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 
     repo_id, root = pusht_dataset
-    ds = LeRobotDataset(repo_id, root=root)
-    features = dataset_to_policy_features(ds.meta.features)
-    config = RagDiffConfig(
-        device="cpu", d_model=16, n_layers=1, n_heads=2, dim_feedforward=32, horizon=8, n_action_steps=4,
-        num_inference_steps=3, pretrained_backbone_weights=None,
-        input_features={k: f for k, f in features.items() if k != "action"},
-        output_features={"action": features["action"]})
+    ds, config = tiny_dataset_policy_config(repo_id, root)
     checkpoints = []
     for seed in (0, 1):
         torch.manual_seed(seed)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import tiny_env_state_policy
+from conftest import tiny_dataset_policy_config, tiny_env_state_policy
 
 from lerobot_ragdiff.configuration_ragdiff import MemoryConfig
 from lerobot_ragdiff.memory.index import ExactIndex, FaissIndex
@@ -135,22 +135,13 @@ def test_mismatched_memories_and_queries_are_clear_errors():
 
 @pytest.fixture(scope="module")
 def policy_and_memory(pusht_dataset, tmp_path_factory):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig, RagDiffConfig
+    from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
     from lerobot_ragdiff.memory.build import build_memory
     from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 
     repo_id, root = pusht_dataset
-    ds = LeRobotDataset(repo_id, root=root)
-    features = dataset_to_policy_features(ds.meta.features)
-    config = RagDiffConfig(
-        device="cpu", d_model=32, n_layers=1, n_heads=2, dim_feedforward=64, horizon=8, n_action_steps=4,
-        num_inference_steps=5, pretrained_backbone_weights=None,
-        input_features={k: f for k, f in features.items() if k != "action"},
-        output_features={"action": features["action"]},
-        guidance=GuidanceConfig(value_scale=1.0, value_schedule="constant", guard_iters=20))
+    ds, config = tiny_dataset_policy_config(
+        repo_id, root, guidance=GuidanceConfig(value_scale=1.0, value_schedule="constant", guard_iters=20))
     policy = RagDiffPolicy(config, dataset_stats=ds.meta.stats).eval()
     out = tmp_path_factory.mktemp("mem") / "prefmem"
     memory = build_memory(policy, root, repo_id, out, stride=3)
