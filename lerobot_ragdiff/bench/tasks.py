@@ -146,7 +146,7 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # 0.70 / 0.20 / 0.09 and 0.73 / 0.48 / 0.20 (early guidance barely acts). Constant meets the two
     # rate targets on these episodes (0.38x / 0.35x) at the highest success of the points that do, with
     # the lowest rates (docs, run AA: the rule read as the targets are). On 480 episodes (seeds
-    # 5000-5479; DP 0.692 / 0.49 / 0.20) that point gave -0.015 +- 0.013 success against DP's, 0.39x
+    # 5000-5479; DP 0.667 / 0.52 / 0.22) that point gave -0.015 +- 0.013 success against DP's, 0.39x
     # force and 0.37x afford; with BedBathing's 5 N contact floor (force_floor) +0.004 / 0.41x / 0.37x,
     # and the floor with force weight 0.5 -0.010 +- 0.014 / 0.36x / 0.37x: better on all three (run AB).
     "ShelfCleaning-v0": {"attn_scale": 0.0, "value_scale": 0.3, "lambda_afford": 3000.0, "force_floor": 5.0,
