@@ -14,8 +14,7 @@ in the dataset's action units (the checkpoint's post-processor unnormalises the 
 averaged over the action dimensions, between a chunk DP samples (`sampler=dp`, seeded noise) and the
 demonstration's actions over the steps a chunk executes. It compares checkpoints whose normalisation
 statistics differ (bases trained on different recordings); the loss terms are in each checkpoint's
-own normalised units. Prints the mean of each figure over the
-batches, ± one standard error.
+own normalised units. Prints the mean of each figure over the batches, ± one standard error.
 """
 
 import argparse
@@ -29,6 +28,7 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION
+from torch.utils.data import default_collate
 from tqdm import tqdm
 
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
@@ -66,9 +66,7 @@ def split_losses(policy, preprocessor, postprocessor, dataset: LeRobotDataset, b
         raise ValueError(f"{len(frames)} frames hold fewer than {batches} batches of {batch_size}")
     terms: dict[str, list[float]] = {}
     for b in tqdm(range(batches), desc="batches", leave=False):
-        items = [dataset[int(i)] for i in frames[b * batch_size:(b + 1) * batch_size]]
-        batch = {k: torch.stack([it[k] for it in items]) for k, v in items[0].items() if isinstance(v, torch.Tensor)}
-        batch["task"] = [it["task"] for it in items]
+        batch = default_collate([dataset[int(i)] for i in frames[b * batch_size:(b + 1) * batch_size]])
         actions = batch[ACTION].clone()  # the demonstration, in dataset units
         batch = preprocessor(batch)
         torch.manual_seed(seed + b)  # the same noise and timesteps for every checkpoint

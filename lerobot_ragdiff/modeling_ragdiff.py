@@ -478,6 +478,11 @@ class RagDiffPolicy(PreTrainedPolicy):
         lambdas = {f"lambda_{t}": getattr(g, f"lambda_{t}") if only in (None, t) else 0.0 for t in VALUE_TERMS}
         head, force_fn = ((self.step_force_head, self._step_force_chunk_fn) if g.value_force_model == "h_phi"
                           else (self.force_head, self._force_fn))
+        cost_settings = dict(lambdas, margin=g.margin, force_floor=g.force_floor)
+
+        def positions_of(pref: Preference, actions: Tensor) -> Tensor:
+            dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
+            return actions[..., self._position_dims(dim)]
 
         def cost(x0: Tensor, repeats: int = 1) -> Tensor:
             actions = self.stats.unnormalize(x0, ACTION)[:, n_past:]
@@ -490,19 +495,15 @@ class RagDiffPolicy(PreTrainedPolicy):
                     and not preferences[0].is_empty:
                 # One preference for the whole batch (the usual case): one vectorised cost.
                 pref = preferences[0]
-                dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
-                return preference_cost(pref, actions[..., self._position_dims(dim)], forces, margin=g.margin,
-                                       force_floor=g.force_floor, **lambdas)
+                return preference_cost(pref, positions_of(pref, actions), forces, **cost_settings)
             parts = []
             for i, pref in enumerate(preferences):
                 rows = slice(i * repeats, (i + 1) * repeats)
                 if pref is None or pref.is_empty:
                     parts.append(x0.new_zeros(repeats))
                     continue
-                dim = (pref.regions[0].dim if pref.regions else len(pref.goal) if pref.goal else actions.shape[-1])
-                positions = actions[rows][..., self._position_dims(dim)]
-                parts.append(preference_cost(pref, positions, None if forces is None else forces[rows],
-                                             margin=g.margin, force_floor=g.force_floor, **lambdas))
+                parts.append(preference_cost(pref, positions_of(pref, actions[rows]),
+                                             None if forces is None else forces[rows], **cost_settings))
             return torch.cat(parts)
 
         return cost
