@@ -300,10 +300,10 @@ def _snapshot(root: Path) -> None:
 def repair_dataset(root: str | Path) -> bool:
     """Bring a recording killed hard (SIGKILL, power loss) while saving back to its last checkpoint.
 
-    Parquet files that were still being written (no footer), and the files of an episode that info.json
-    counts but whose metadata row was never flushed, are removed and the metadata restored from the
-    snapshot taken at the last checkpoint; the frames of an episode written but never counted are
-    removed. Returns True when something was repaired."""
+    Parquet files that were still being written (no footer; meta/tasks.parquet too), and the files of
+    an episode that info.json counts but whose metadata row was never flushed, are removed and the
+    metadata restored from the snapshot taken at the last checkpoint; the frames of an episode written
+    but never counted are removed. Returns True when something was repaired."""
     import pyarrow.parquet as pq
 
     root = Path(root)
@@ -314,6 +314,15 @@ def repair_dataset(root: str | Path) -> bool:
                 readable[path] = pq.ParquetFile(path).metadata.num_rows
             except Exception:  # noqa: BLE001 - any unreadable file is an interrupted write
                 broken.append(path)
+
+    # meta/tasks.parquet is rewritten when an episode brings a new task: a kill there leaves it footer-less
+    # (the snapshot holds the last checkpoint's copy, which the restore below puts back)
+    tasks_path = root / "meta" / "tasks.parquet"
+    if tasks_path.exists():
+        try:
+            pq.ParquetFile(tasks_path)
+        except Exception:  # noqa: BLE001 - as above
+            broken.append(tasks_path)
 
     # the episode indices each readable file holds, read once
     episodes_in = {path: set(pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())

@@ -248,3 +248,18 @@ def test_repair_restores_the_last_checkpoint(tmp_path):
     settings.episodes, settings.resume = 3, True
     record_dataset(env_cfg, settings, progress=False)
     assert LeRobotDataset("local/rep", root=root).num_episodes == 3
+
+
+def test_repair_restores_a_half_written_tasks_file(tmp_path):
+    # A kill while LeRobot rewrote meta/tasks.parquet for a new task (the fresh-clone run that found it:
+    # LeRobotDataset then failed reading it). Repair puts back the last checkpoint's copy.
+    root = tmp_path / "tasks"
+    settings = RecordSettings(repo_id="local/tasks", root=root, episodes=2, careless_fraction=0.0, keep_failed=True)
+    record_dataset(small_env(episode_length=10), settings, progress=False)
+    tasks = root / "meta" / "tasks.parquet"
+    saved = tasks.read_bytes()
+    tasks.write_bytes(saved[: len(saved) // 2])  # no footer
+    assert recording.repair_dataset(root)
+    assert tasks.read_bytes() == saved
+    ds = LeRobotDataset("local/tasks", root=root)
+    assert ds.num_episodes == 2 and len(ds) == sum(ds.meta.episodes[i]["length"] for i in range(2))
