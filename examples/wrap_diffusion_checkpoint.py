@@ -31,7 +31,7 @@ def train_small_diffusion(work: Path) -> Path:
            "--dataset.repo_id=local/wrap_demo", f"--dataset.root={work / 'data'}", "--policy.device=cpu",
            "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null", "--policy.down_dims=[64,128]",
            "--policy.horizon=16", "--policy.num_inference_steps=10", "--steps=300", "--batch_size=32",
-           "--save_freq=300", "--num_workers=0", "--wandb.enable=false", f"--output_dir={work / 'train'}"]
+           "--save_freq=300", "--num_workers=0", "--trackio.enable=false", f"--output_dir={work / 'train'}"]
     subprocess.run(cmd, check=True, env=dict(os.environ, HF_HUB_OFFLINE="1"), capture_output=True)
     return work / "train" / "checkpoints" / "last" / "pretrained_model"
 

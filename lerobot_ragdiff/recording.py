@@ -112,7 +112,7 @@ class RecordSettings:
 
 # ---------------------------------------------------------------------------------------------- env side
 def make_env(env_cfg):
-    """One (non-vectorised) env exactly as ``env_cfg.create_envs`` would build each sub-env."""
+    """One (non-vectorised) env, as LeRobot's gym integration builds each env of ``lerobot-eval``'s vector env."""
     import gymnasium as gym
     from gymnasium.envs.registration import registry
 

@@ -15,9 +15,11 @@ from lerobot_ragdiff.smoke_data import record_gym_pusht
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("WANDB_MODE", "disabled")
 
 VENV_BIN = Path(sys.executable).parent
+# LeRobot 0.7's `lerobot-eval` renders videos from an RGB observation unless it records the rollouts as a
+# dataset instead, and most of the tests' envs are state-only.
+EVAL_RECORDING = "--eval.recording=true"
 
 # A model small enough for CPU tests, as LeRobot CLI flags.
 TINY_POLICY_FLAGS = [
@@ -62,7 +64,7 @@ def _kill_process_tree(popen: subprocess.Popen) -> None:
 
 def run_cli(args: list[str], cwd: Path, timeout: int = 600,
             extra_env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled", **(extra_env or {}))
+    env = dict(os.environ, HF_HUB_OFFLINE="1", **(extra_env or {}))
     # A session of its own, so a timeout can kill the command's process group with it.
     with subprocess.Popen(args, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                           start_new_session=True) as popen:

@@ -12,7 +12,7 @@ import gym_caregiving
 from gym_caregiving import TASKS
 from gym_caregiving.env_config import CaregivingEnvConfig
 
-from conftest import VENV_BIN, run_cli, run_lerobot_eval_many
+from conftest import EVAL_RECORDING, VENV_BIN, run_cli, run_lerobot_eval_many
 
 
 def expert_stats(task: str, obs_type: str, seeds=(0, 1)) -> dict[str, dict[str, torch.Tensor]]:
@@ -138,7 +138,8 @@ def evaluated_tasks(tmp_path_factory):
         ckpt = tiny_checkpoint(task, _eval_obs_type(task), root / task / "ckpt")
         runs.append([f"--policy.path={ckpt}", "--env.type=caregiving", f"--env.task={task}",
                      f"--env.obs_type={_eval_obs_type(task)}", "--env.episode_length=6", "--eval.n_episodes=1",
-                     "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={root / task / 'eval'}"])
+                     "--eval.batch_size=1", EVAL_RECORDING, "--policy.device=cpu",
+                     f"--output_dir={root / task / 'eval'}"])
     run_lerobot_eval_many(runs, cwd=root)
     return root
 

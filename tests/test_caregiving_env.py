@@ -91,20 +91,23 @@ def test_seeded_reset_and_rollout_are_deterministic(task):
 
 
 def test_time_limit_and_vector_env_through_the_lerobot_config():
-    from lerobot.envs.utils import preprocess_observation
+    from lerobot.envs.factory import make_env
+    from lerobot.envs.utils import prepare_canonical_observation
 
     cfg = CaregivingEnvConfig(task="Serving-v0", episode_length=3)
-    envs = cfg.create_envs(n_envs=1)
-    vec = envs["caregiving"][0]
+    vec = make_env(cfg, n_envs=1)[cfg.task][0]  # LeRobot 0.7 keys the vector envs by task
     obs, _ = vec.reset(seed=[0])
-    batch = preprocess_observation(obs)
+    batch = prepare_canonical_observation(obs)
     for key in ("observation.state", "observation.environment_state", "observation.images.scene",
                 "observation.images.wrist", "observation.force", "observation.preference"):
         assert key in batch, key
     assert tuple(batch["observation.images.wrist"].shape) == (1, 3, 96, 96)
+    assert vec.call("task_description")[0] != cfg.gym_id  # the episode's own instruction
     hold = np.array([[0.55, -0.2, 1.0, 1.0]], dtype=np.float32)
-    truncs = [vec.step(hold)[3][0] for _ in range(3)]
-    assert truncs == [False, False, True]
+    steps = [vec.step(hold) for _ in range(3)]
+    assert [step[3][0] for step in steps] == [False, False, True]
+    assert set(steps[-1][4]["metrics"]) == {"progress", "force_violation_rate", "afford_violation_rate",
+                                             "max_force"}
     vec.close()
 
 

@@ -5,11 +5,11 @@ import json
 import pytest
 import torch
 
-from conftest import TINY_POLICY_FLAGS, VENV_BIN, run_cli, run_lerobot_eval_many
+from conftest import EVAL_RECORDING, TINY_POLICY_FLAGS, VENV_BIN, run_cli, run_lerobot_eval_many
 
 REGION_PREFERENCE = '{"regions": [{"kind": "circle", "center": [256, 256], "radius": 60}]}'
 TRAIN_FLAGS = ["--steps=4", "--batch_size=4", "--save_freq=4", "--log_freq=1", "--env_eval_freq=0",
-               "--num_workers=0", "--wandb.enable=false"]
+               "--num_workers=0", "--trackio.enable=false"]
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_lerobot_eval_runs_the_checkpoint_on_pusht(trained_checkpoint, tmp_path)
     out = tmp_path / "eval"
     run_cli([str(VENV_BIN / "lerobot-eval"), f"--policy.path={trained_checkpoint}", "--env.type=pusht",
              "--env.obs_type=environment_state_agent_pos", "--env.episode_length=12", "--eval.n_episodes=1",
-             "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}"], cwd=tmp_path)
+             "--eval.batch_size=1", EVAL_RECORDING, "--policy.device=cpu", f"--output_dir={out}"], cwd=tmp_path)
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
 
@@ -82,7 +82,7 @@ def test_torchrun_two_processes_double_the_effective_batch(pusht_dataset, tmp_pa
         out = tmp_path / "ddp_again"
         proc = train(out)
     log = proc.stdout + proc.stderr
-    assert "Effective batch size: 4 x 2 = 8" in log
+    assert "Effective batch size: 4 x 2 dp workers x 1 grad accum = 8" in log
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
 
@@ -114,7 +114,7 @@ def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, p
     runs = [[f"--policy.path={trained_checkpoint}", f"--policy.sampler={mode}", f"--policy.memory.path={memory}",
              f"--policy.guidance.preference={REGION_PREFERENCE}", "--env.type=pusht",
              "--env.obs_type=environment_state_agent_pos", "--env.episode_length=8", "--eval.n_episodes=1",
-             "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / f'eval_{mode}'}"]
+             "--eval.batch_size=1", EVAL_RECORDING, "--policy.device=cpu", f"--output_dir={tmp_path / f'eval_{mode}'}"]
             for mode in modes]
     run_lerobot_eval_many(runs, cwd=tmp_path)  # the seven modes in one process
     for mode in modes:

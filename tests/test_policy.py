@@ -1,5 +1,7 @@
 """Unit tests of the ragdiff policy: shapes, memory tokens, determinism, save/load, validation."""
 
+import dataclasses
+
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -145,7 +147,8 @@ def test_save_load_round_trip(tmp_path):
     policy = RagDiffPolicy(config).eval()
     policy.save_pretrained(tmp_path)
     loaded = RagDiffPolicy.from_pretrained(tmp_path).eval()
-    assert loaded.config == policy.config
+    assert loaded.config.pretrained_path == tmp_path  # LeRobot records where a config was loaded from
+    assert dataclasses.replace(loaded.config, pretrained_path=None) == policy.config
     ref, got = policy.state_dict(), loaded.state_dict()
     assert ref.keys() == got.keys()
     for key in ref:

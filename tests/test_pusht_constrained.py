@@ -341,21 +341,18 @@ def test_env_config_import_is_cheap():
 
 def test_lerobot_env_factory_and_observation_keys():
     from lerobot.envs.factory import make_env
-    from lerobot.envs.utils import preprocess_observation
 
     cfg = PushtConstrainedEnvConfig(obs_type="environment_state_agent_pos", episode_length=5)
-    envs = make_env(cfg, n_envs=2)
-    vec = envs["pusht_constrained"][0]
+    vec = make_env(cfg, n_envs=2)[cfg.task][0]  # LeRobot 0.7 keys the vector envs by task
     obs, _ = vec.reset(seed=[0, 1])
-    batch = preprocess_observation(obs)
-    assert batch["observation.force"].shape == (2, 1)
-    assert batch["observation.preference"].shape == (2, 18)
-    assert batch["observation.environment_state"].shape == (2, 16)
+    assert obs["observation.force"].shape == (2, 1)
+    assert obs["observation.preference"].shape == (2, 18)
+    assert obs["observation.environment_state"].shape == (2, 16)
     assert vec.call("task_description")[0].startswith("Push the T")
     for _ in range(5):
         obs, _, terminated, truncated, info = vec.step(vec.action_space.sample())
     assert truncated.all() or terminated.any()
-    assert "afford_violation_rate" in info.get("final_info", info)
+    assert "afford_violation_rate" in info["metrics"]  # what lerobot-eval records per episode
     vec.close()
 
 

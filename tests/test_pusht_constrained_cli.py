@@ -7,10 +7,10 @@ import json
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from conftest import TINY_POLICY_FLAGS, VENV_BIN, run_cli
+from conftest import EVAL_RECORDING, TINY_POLICY_FLAGS, VENV_BIN, run_cli
 
 TRAIN_FLAGS = ["--steps=3", "--batch_size=4", "--save_freq=3", "--log_freq=1", "--env_eval_freq=0",
-               "--num_workers=0", "--wandb.enable=false"]
+               "--num_workers=0", "--trackio.enable=false"]
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,11 @@ def test_lerobot_eval_on_pusht_constrained(constrained_checkpoint, tmp_path):
              "--env.type=pusht_constrained", "--env.obs_type=environment_state_agent_pos",
              "--env.episode_length=10", "--env.force_threshold=6000",
              "--env.regions=[{shape: circle, center: [120, 400], radius: 35}]",
-             "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}"],
+             "--eval.n_episodes=1", "--eval.batch_size=1", EVAL_RECORDING, "--policy.device=cpu",
+             f"--output_dir={out}"],
             cwd=tmp_path)
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
+    episode = info["per_task"][0]["metrics"]["per_episode"][0]
+    metrics = episode["metrics"]  # the env's figures at the episode's end, as lerobot-eval records them
+    assert {"force_violation_rate", "afford_violation_rate", "coverage"} <= set(metrics)

@@ -11,6 +11,7 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"  # headless machines: offscreen EGL rendering
 
 from gymnasium.envs.registration import register, registry
+from gym_pusht_constrained.wrappers import TASK_DESCRIPTION_WRAPPER
 
 from .spec import CONTROL_HZ, TASK_SPECS, TASKS, get_task_spec
 
@@ -26,7 +27,7 @@ for _task, _entry in _ENTRY_POINTS.items():
     _id = f"gym_caregiving/{_task}"
     if _id not in registry:
         register(id=_id, entry_point=_entry, max_episode_steps=TASK_SPECS[_task].episode_length,
-                 nondeterministic=False)
+                 nondeterministic=False, additional_wrappers=(TASK_DESCRIPTION_WRAPPER,))
 
 
 

@@ -685,6 +685,8 @@ class CaregivingEnv(gym.Env):
             "ik_error": float(getattr(self, "_ik_err", 0.0)),
         }
         info.update(self._task_info())
+        # The episode's figures so far, where `lerobot-eval` records each episode's last values.
+        info["metrics"] = {k: float(info[k]) for k in self.episode_metric_keys if k != "is_success"}
         self._last_metrics = info
         return info
 

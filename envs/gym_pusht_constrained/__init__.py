@@ -13,6 +13,8 @@ See ``env.py`` (observation, info, force units), ``users.py`` (preference vector
 
 from gymnasium.envs.registration import register, registry
 
+from .wrappers import TASK_DESCRIPTION_WRAPPER
+
 ENV_ID = "gym_pusht_constrained/PushTConstrained-v0"
 
 if ENV_ID not in registry:
@@ -21,6 +23,7 @@ if ENV_ID not in registry:
         entry_point="gym_pusht_constrained.env:PushTConstrainedEnv",
         max_episode_steps=300,
         kwargs={"obs_type": "environment_state_agent_pos"},
+        additional_wrappers=(TASK_DESCRIPTION_WRAPPER,),
     )
 
 

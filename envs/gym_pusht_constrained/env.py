@@ -209,6 +209,7 @@ class PushTConstrainedEnv(PushTEnv):
         info = self._get_info()
         info["is_success"] = False
         info.update(self._constraint_info(0.0, False, False, changed=False))
+        info["metrics"] = self._episode_metrics(info)
         return observation, info
 
     def step(self, action):
@@ -247,7 +248,12 @@ class PushTConstrainedEnv(PushTEnv):
             if "pixels" in observation:
                 observation["pixels"] = self._render()
         info["preference_changed"] = changed
+        info["metrics"] = self._episode_metrics(info)
         return observation, reward, terminated, truncated, info
+
+    def _episode_metrics(self, info: dict) -> dict[str, float]:
+        """The episode's figures so far, where `lerobot-eval` records each episode's last values."""
+        return {k: float(info[k]) for k in self.episode_metric_keys if k != "is_success" and k in info}
 
     @staticmethod
     def _swept_sdf(regions, a, b) -> tuple[float, float]:

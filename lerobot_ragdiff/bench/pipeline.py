@@ -31,7 +31,7 @@ class StageError(RuntimeError):
 
 def run_logged(args: list[str], log: Path, stage: str) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"), WANDB_MODE="disabled",
+    env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"),
                OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     with log.open("a") as f:
         f.write(f"\n$ {' '.join(args)}\n")
@@ -155,7 +155,7 @@ class TaskPipeline:
                 "--policy.pretrained_backbone_weights=null", *policy,
                 f"--policy.guidance.train_constraint={constraint}", f"--steps={steps}",
                 f"--batch_size={b.batch_size}", f"--save_freq={min(b.save_freq, steps)}", "--log_freq=100",
-                f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--wandb.enable=false", "--env_eval_freq=0",
+                f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--trackio.enable=false", "--env_eval_freq=0",
                 f"--output_dir={out}"]
 
     def _train(self) -> None:

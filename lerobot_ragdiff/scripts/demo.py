@@ -53,7 +53,7 @@ def regenerate_assets(assets: Path, work: Path, episodes: int, steps: int) -> No
           "--policy.n_heads=4", "--policy.dim_feedforward=512", "--policy.noise_scheduler_type=DDIM",
           "--policy.num_inference_steps=10", f"--policy.guidance.train_constraint={TRAIN_CONSTRAINT}",
           f"--steps={steps}", "--batch_size=64", f"--save_freq={steps}", "--log_freq=200", "--num_workers=1",
-          "--seed=0", "--wandb.enable=false", f"--output_dir={train}"], work / "train.log")
+          "--seed=0", "--trackio.enable=false", f"--output_dir={train}"], work / "train.log")
     checkpoint = train / "checkpoints" / "last" / "pretrained_model"
     _run([str(BIN / "lerobot-ragdiff-memory"), "build", f"--policy.path={checkpoint}",
           "--dataset.repo_id=local/demo_pusht_constrained", f"--dataset.root={data}", f"--out={work / 'prefmem'}",
