@@ -48,8 +48,12 @@ POLICY_FLAGS = {
 # position and scene.
 CONTACT_FORCE_MODEL = {"force_model": "contact", "force_position_dims": [0, 1, 2], "aux_lr": 1e-3}
 # PushT's force_position_dims (the agent position) are read by h_phi alone (STEP_FIT_TASKS): its
-# g_phi is the transition model, which training fits without them.
-TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2, "force_position_dims": [0, 1]},
+# g_phi is the transition model, which training fits without them. PushT samples with the average of
+# its weights (use_ema): run AD's 400 demonstrations over 24,000 steps, averaged, reached 0.27 / 0.31 /
+# 0.31 mean max coverage at 16k / 20k / 24k steps on 200 validation episodes, against 0.213 for the
+# 100- and the 400-demonstration bases of 8,000 steps (docs).
+TASK_POLICY_FLAGS: dict[str, dict] = {PUSHT: {"obs_encoder_layers": 2, "force_position_dims": [0, 1],
+                                              "use_ema": True},
                                       "ShelfCleaning-v0": CONTACT_FORCE_MODEL | {"force_anchor_dims": [0, 1, 2]},
                                       "BedBathing-v0": CONTACT_FORCE_MODEL}
 # Tasks whose trained g_phi is fitted further on its own (`Budget.force_fit_steps`, force_fit.py) before
@@ -255,11 +259,12 @@ BUDGETS = {
     "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40,
                     force_fit_steps=20, step_fit_rollouts=2, step_fit_steps=20),
-    # The docs' table. Training runs at 2-3 steps/s on 2 CPU cores with two loader workers (run H;
-    # LeRobotDataset's per-item loading dominates), so the whole suite does not fit one working
-    # session. The docs' figures (runs D, G, H and I) come from bases trained with these entries:
-    # MedicineHandover's in run C, PushT's in run D, BedBathing's (4,000 steps, chosen on validation
-    # episodes) in run E, ShelfCleaning's and Serving's in run H, DrinkFetching's (8,000 steps) in run I.
+    # The docs' table. Training ran at 2-3 steps/s on 2 CPU cores with two loader workers under LeRobot
+    # 0.6 (run H; its per-item loading dominated) and about 5.5 under 0.7 (run AD), so the whole suite
+    # does not fit one working session. The docs' figures come from bases trained with these entries:
+    # MedicineHandover's in run C, BedBathing's (4,000 steps, chosen on validation episodes) in run E,
+    # ShelfCleaning's and Serving's in run H, DrinkFetching's (8,000 steps) in run I, PushT's (400
+    # demonstrations, 24,000 steps; 100 and 8,000 in runs D-AC) in run AD.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos. Q1 has 50 episodes (20 before run Z): at 20 a success rate's standard error is up
     # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
@@ -267,9 +272,9 @@ BUDGETS = {
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
                    force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
-                   task_demos=((PUSHT, 100), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
+                   task_demos=((PUSHT, 400), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
-                   task_train_steps=((PUSHT, 8000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),
+                   task_train_steps=((PUSHT, 24_000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),
                                      ("Serving-v0", 2500), ("MedicineHandover-v0", 5000),
                                      ("DrinkFetching-v0", 8000))),
 }
