@@ -29,7 +29,7 @@ def test_recorded_dataset_loads_with_users_and_expert_labels(tmp_path):
                               keep_failed=True)
     record_dataset(small_env(), settings, progress=False)
     ds = LeRobotDataset("local/rec", root=root)
-    assert ds.meta.info["codebase_version"].startswith("v3")
+    assert ds.meta.info.codebase_version.startswith("v3")
     assert ds.num_episodes == 3
     for key in ("observation.state", "observation.environment_state", "observation.force",
                 "observation.preference", "action", "annotation.careful", "annotation.preference"):
