@@ -102,7 +102,8 @@ def test_time_limit_and_vector_env_through_the_lerobot_config():
                 "observation.images.wrist", "observation.force", "observation.preference"):
         assert key in batch, key
     assert tuple(batch["observation.images.wrist"].shape) == (1, 3, 96, 96)
-    assert vec.call("task_description")[0] != cfg.gym_id  # the episode's own instruction
+    # the episode's own instruction, not the task's name LeRobot falls back on (the TaskDescription wrapper)
+    assert vec.call("task_description")[0] not in (cfg.task, cfg.gym_id)
     hold = np.array([[0.55, -0.2, 1.0, 1.0]], dtype=np.float32)
     steps = [vec.step(hold) for _ in range(3)]
     assert [step[3][0] for step in steps] == [False, False, True]

@@ -9,7 +9,7 @@ class TaskDescription(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     LeRobot 0.7's vector env reads ``task_description`` as a plain attribute of the outermost wrapper,
     and gymnasium's wrappers do not forward attributes. Without this, an episode's instruction (a
-    stated preference, the drink asked for) would reach the policy as the gym id.
+    stated preference, the drink asked for) would reach the policy as the task's name.
     """
 
     def __init__(self, env: gym.Env):
