@@ -297,6 +297,16 @@ def _snapshot(root: Path) -> None:
     os.replace(tmp, final)
 
 
+def _footer_rows(path: Path) -> int | None:
+    """A parquet file's row count from its footer; None when the file has none (an interrupted write)."""
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.ParquetFile(path).metadata.num_rows
+    except Exception:  # noqa: BLE001 - any unreadable file is an interrupted write
+        return None
+
+
 def repair_dataset(root: str | Path) -> bool:
     """Bring a recording killed hard (SIGKILL, power loss) while saving back to its last checkpoint.
 
@@ -310,19 +320,17 @@ def repair_dataset(root: str | Path) -> bool:
     broken, readable = [], {}  # readable: path -> its row count (from the footer the check reads anyway)
     for sub in ("data", "meta/episodes"):
         for path in sorted((root / sub).rglob("*.parquet")):
-            try:
-                readable[path] = pq.ParquetFile(path).metadata.num_rows
-            except Exception:  # noqa: BLE001 - any unreadable file is an interrupted write
+            rows = _footer_rows(path)
+            if rows is None:
                 broken.append(path)
+            else:
+                readable[path] = rows
 
     # meta/tasks.parquet is rewritten when an episode brings a new task: a kill there leaves it footer-less
     # (the snapshot holds the last checkpoint's copy, which the restore below puts back)
     tasks_path = root / "meta" / "tasks.parquet"
-    if tasks_path.exists():
-        try:
-            pq.ParquetFile(tasks_path)
-        except Exception:  # noqa: BLE001 - as above
-            broken.append(tasks_path)
+    if tasks_path.exists() and _footer_rows(tasks_path) is None:
+        broken.append(tasks_path)
 
     # the episode indices each readable file holds, read once
     episodes_in = {path: set(pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())
