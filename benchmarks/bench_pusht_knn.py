@@ -27,7 +27,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from lerobot_ragdiff.bench import tasks  # noqa: E402
-from lerobot_ragdiff.evaluation import make_env  # noqa: E402
+from lerobot_ragdiff.env_factory import make_env  # noqa: E402
 from lerobot_ragdiff.normalization import PolicyStatistics  # noqa: E402
 
 VALIDATION_SEED = 5000  # benchmarks/bench_validation.py's seeds, never the benchmark's own

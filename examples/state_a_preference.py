@@ -13,7 +13,8 @@ from pathlib import Path
 
 from gym_pusht_constrained.env_config import PushtConstrainedEnvConfig
 
-from lerobot_ragdiff.evaluation import PolicyRunner, make_env
+from lerobot_ragdiff.env_factory import make_env
+from lerobot_ragdiff.evaluation import PolicyRunner
 from lerobot_ragdiff.memory.store import PrefMem
 from lerobot_ragdiff.scripts.demo import ASSETS
 

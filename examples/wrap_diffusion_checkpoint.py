@@ -18,7 +18,8 @@ import numpy as np
 from lerobot.envs.configs import PushtEnv
 
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig, RagDiffConfig
-from lerobot_ragdiff.evaluation import PolicyRunner, make_env
+from lerobot_ragdiff.env_factory import make_env
+from lerobot_ragdiff.evaluation import PolicyRunner
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 from lerobot_ragdiff.smoke_data import record_gym_pusht
 

@@ -45,16 +45,6 @@ class EpisodeResult:
             "memory_updates": self.memory_updates}
 
 
-def make_env(env_cfg, render: bool = False) -> gym.Env:
-    import importlib
-
-    importlib.import_module(env_cfg.package_name)
-    kwargs = dict(env_cfg.gym_kwargs)
-    if render:
-        kwargs["render_mode"] = "rgb_array"
-    return gym.make(env_cfg.gym_id, disable_env_checker=True, **kwargs)
-
-
 class PolicyRunner:
     """A loaded policy with its processors, ready to act in an env of `env_cfg`."""
 

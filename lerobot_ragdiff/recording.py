@@ -67,6 +67,8 @@ from typing import Any
 
 import numpy as np
 
+from .env_factory import make_env
+
 logger = logging.getLogger(__name__)
 
 EPISODE_LOG = "meta/ragdiff_episodes.jsonl"
@@ -111,23 +113,6 @@ class RecordSettings:
 
 
 # ---------------------------------------------------------------------------------------------- env side
-def make_env(env_cfg):
-    """One (non-vectorised) env, as LeRobot's gym integration builds each env of ``lerobot-eval``'s vector env."""
-    import gymnasium as gym
-    from gymnasium.envs.registration import registry
-
-    if env_cfg.gym_id not in registry:
-        try:
-            importlib.import_module(env_cfg.package_name)
-        except ModuleNotFoundError as e:
-            raise ModuleNotFoundError(
-                f"Package '{env_cfg.package_name}' for env type '{env_cfg.type}' is not installed."
-            ) from e
-    if env_cfg.gym_id not in registry:
-        raise gym.error.NameNotFound(f"'{env_cfg.package_name}' did not register '{env_cfg.gym_id}'.")
-    return gym.make(env_cfg.gym_id, disable_env_checker=True, **env_cfg.gym_kwargs)
-
-
 def expert_factory(env_cfg) -> Callable:
     """The env package's ``make_expert(env, careful, rng)``."""
     module = importlib.import_module(env_cfg.package_name)

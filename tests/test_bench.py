@@ -522,3 +522,33 @@ def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_datas
             run(checkpoints[0], bad)
         assert message in capsys.readouterr().err
     assert len(first["2:3"]["action_mse"]["batches"]) == 2  # kept per batch, for pairing checkpoints
+
+
+def test_a_long_schedule_saves_at_most_max_checkpoints_on_multiples_of_save_freq(tmp_path):
+    from lerobot_ragdiff.bench.pipeline import TaskPipeline
+
+    full = BUDGETS["full"]
+    for task in TASKS:
+        steps, freq = full.steps_for(task), full.save_freq_for(task)
+        assert freq % full.save_freq == 0 or freq == steps
+        assert steps // freq <= full.max_checkpoints
+        assert f"--save_freq={freq}" in TaskPipeline(task, full, tmp_path).train_args()
+    assert full.save_freq_for(PUSHT) == 2000  # 24,000 steps: 12 checkpoints, not 48
+    assert full.save_freq_for("BedBathing-v0") == full.save_freq  # 4,000 steps: 8 at every 500
+    assert BUDGETS["smoke"].save_freq_for(PUSHT) == BUDGETS["smoke"].steps_for(PUSHT)
+
+
+def test_stages_run_one_torch_thread_but_training_gets_every_core(tmp_path, monkeypatch):
+    import sys
+
+    from lerobot_ragdiff.bench.pipeline import run_logged
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    probe = [sys.executable, "-c", "import os; print('OMP', os.environ.get('OMP_NUM_THREADS'))"]
+    run_logged(probe, tmp_path / "eval.log", "probe")
+    run_logged(probe, tmp_path / "train.log", "probe", single_threaded=False)
+    assert "OMP 1" in (tmp_path / "eval.log").read_text()
+    assert "OMP None" in (tmp_path / "train.log").read_text()
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's setting wins
+    run_logged(probe, tmp_path / "user.log", "probe")
+    assert "OMP 3" in (tmp_path / "user.log").read_text()

@@ -263,3 +263,22 @@ def test_repair_restores_a_half_written_tasks_file(tmp_path):
     assert tasks.read_bytes() == saved
     ds = LeRobotDataset("local/tasks", root=root)
     assert ds.num_episodes == 2 and len(ds) == sum(ds.meta.episodes[i]["length"] for i in range(2))
+
+
+def test_make_env_names_a_missing_package_or_an_unregistered_id():
+    import gymnasium as gym
+    from types import SimpleNamespace
+
+    from lerobot_ragdiff.env_factory import make_env
+
+    missing = SimpleNamespace(type="nope", package_name="gym_no_such_package", gym_id="gym_no_such_package/X-v0",
+                              gym_kwargs={})
+    with pytest.raises(ModuleNotFoundError, match="'gym_no_such_package' for env type 'nope' is not installed"):
+        make_env(missing)
+    unregistered = SimpleNamespace(type="pusht_constrained", package_name="gym_pusht_constrained",
+                                   gym_id="gym_pusht_constrained/NoSuchTask-v0", gym_kwargs={})
+    with pytest.raises(gym.error.NameNotFound, match="did not register 'gym_pusht_constrained/NoSuchTask-v0'"):
+        make_env(unregistered)
+    env = make_env(small_env(), render=True)
+    assert env.render_mode == "rgb_array"
+    env.close()

@@ -20,6 +20,10 @@ from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, S
                     TASK_GUIDANCE, Budget, env_flags, make_env_config, policy_flags, task_slug)
 
 BIN = Path(sys.executable).parent
+# The recorder re-opens the dataset at each checkpoint, and LeRobot reloads every episode's metadata
+# to do so: at one checkpoint per episode a 400-demonstration PushT recording spends most of its time
+# there (docs). A hard kill loses at most 24 episodes; resume re-records them with the same seeds.
+RECORD_CHECKPOINT_EVERY = 25
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 FITTED = Path("force_fit") / "pretrained_model"
 STEP_FITTED = Path("step_fit") / "pretrained_model"
@@ -29,10 +33,13 @@ class StageError(RuntimeError):
     """A stage's subprocess failed; the message names the stage and its log."""
 
 
-def run_logged(args: list[str], log: Path, stage: str) -> None:
+def run_logged(args: list[str], log: Path, stage: str, single_threaded: bool = True) -> None:
+    """Run one stage's CLI, appending its output to `log`. Stages run one torch thread unless
+    `single_threaded` is False (training: torch's own default, every core), or OMP_NUM_THREADS says."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"),
-               OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"))
+    if single_threaded:
+        env.setdefault("OMP_NUM_THREADS", "1")
     with log.open("a") as f:
         f.write(f"\n$ {' '.join(args)}\n")
         f.flush()
@@ -44,7 +51,7 @@ def population_constraint(task: str, n_users: int = 20) -> dict:
     """The CG classifier's training-time constraint: one fixed, population-level user (CG-DP cannot
     adapt at run time, paper §V-D). Median force limit over `n_users` simulated users and the region of
     the user whose region lies nearest the mean region (a medoid), so the constraint is a real user's."""
-    from ..evaluation import make_env
+    from ..env_factory import make_env
     from .protocols import user_preference
 
     env = make_env(make_env_config(task))
@@ -138,7 +145,8 @@ class TaskPipeline:
         args = [str(BIN / "lerobot-ragdiff-record"), *env_flags(self.task), f"--episodes={b.demos_for(self.task)}",
                 "--careless_fraction=0.3", f"--seed={self.seed}", f"--dataset.repo_id={self.repo_id}",
                 f"--dataset.root={self.dataset_root}",
-                f"--frames_after_success={DEMO_FRAMES_AFTER_SUCCESS.get(self.task, 0)}"]
+                f"--frames_after_success={DEMO_FRAMES_AFTER_SUCCESS.get(self.task, 0)}",
+                f"--dataset.checkpoint_every={RECORD_CHECKPOINT_EVERY}"]
         if self.dataset_root.exists():
             args.append("--resume=true")  # an interrupted recording: repair and continue it
         run_logged(args, self.logs / "record.log", f"recording {self.task}")
@@ -154,7 +162,7 @@ class TaskPipeline:
                 "--policy.type=ragdiff", "--policy.device=cpu", "--policy.push_to_hub=false",
                 "--policy.pretrained_backbone_weights=null", *policy,
                 f"--policy.guidance.train_constraint={constraint}", f"--steps={steps}",
-                f"--batch_size={b.batch_size}", f"--save_freq={min(b.save_freq, steps)}", "--log_freq=100",
+                f"--batch_size={b.batch_size}", f"--save_freq={b.save_freq_for(self.task)}", "--log_freq=100",
                 f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--trackio.enable=false", "--env_eval_freq=0",
                 f"--output_dir={out}"]
 
@@ -168,7 +176,9 @@ class TaskPipeline:
         else:
             shutil.rmtree(out, ignore_errors=True)  # a run killed before its first checkpoint
             args = self.train_args()
-        run_logged(args, self.logs / "train.log", f"training {self.task}")
+        # The update is the step's cost under LeRobot 0.7 (its loader takes ~15 % of it in the main
+        # process), so training takes both cores and no loader workers (docs, run AE).
+        run_logged(args, self.logs / "train.log", f"training {self.task}", single_threaded=False)
 
     def _force_fit(self) -> None:
         if not self.fits_force:

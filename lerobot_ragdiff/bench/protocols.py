@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..evaluation import EpisodeResult, PolicyRunner, make_env, run_episode
+from ..env_factory import make_env
+from ..evaluation import EpisodeResult, PolicyRunner, run_episode
 from ..preference_codecs import decode_batch
 from .tasks import LANGUAGE_TASK, MEMORY_MODES, PUSHT, Budget, eval_overrides, make_env_config
 

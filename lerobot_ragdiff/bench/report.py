@@ -302,7 +302,7 @@ def _draw_regions(ax, regions) -> None:
 def plot_trajectories_and_forces(cells: list[dict], path: Path) -> bool:
     """Per task, the first Q1 episode of DP and RAG-Diff: path (top view) over the region to avoid, and
     contact force against the user's threshold."""
-    from ..evaluation import make_env
+    from ..env_factory import make_env
 
     plt = _plt()
     q1 = {(c["task"], c["mode"]): c for c in cells if c["protocol"] == "q1"}
@@ -438,7 +438,8 @@ def render_video(task: str, checkpoint: Path, memory_root: Path, budget: Budget,
     """DP (left) and RAG-Diff (right) side by side on the first Q1 episode of `task`, as a GIF."""
     import imageio.v2 as imageio
 
-    from ..evaluation import make_env, run_episode
+    from ..env_factory import make_env
+    from ..evaluation import run_episode
 
     path = out / f"{task_slug(task)}_dp_vs_ragdiff.gif"
     if path.exists():

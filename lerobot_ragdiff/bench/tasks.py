@@ -8,6 +8,7 @@ Every task uses state-based observations (no cameras) and the same small ragdiff
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -234,8 +235,9 @@ class Budget:
     language_episodes: int
     episode_length: int | None  # None: each task's own length
     save_freq: int
-    # DataLoader workers of `lerobot-train`. LeRobotDataset's per-item loading takes about 80 % of a
-    # training step here, so two workers beside the update roughly halve the step time on 2 cores.
+    # DataLoader workers of `lerobot-train`. Under LeRobot 0.6 per-item loading took about 80 % of a
+    # step, and two workers halved it; under 0.7 a batch loads in ~40 ms in the main process, and the
+    # update's two torch threads run 12 % faster without workers beside them on 2 cores (run AE).
     num_workers: int = 0
     # Updates of g_phi alone after training (`lerobot-ragdiff-fit-force`), for FORCE_FIT_TASKS.
     force_fit_steps: int = 0
@@ -246,12 +248,22 @@ class Budget:
     task_train_steps: tuple[tuple[str, int], ...] = ()
     # DP's Q1 success each task's base should reach (the report checks it); None: not a target here.
     base_success: float | None = None
+    # At most this many checkpoints per training (about 8 MB each for PushT): a long schedule saves
+    # every multiple of `save_freq` that keeps within it, so a resume loses at most a twelfth of it.
+    max_checkpoints: int = 12
 
     def demos_for(self, task: str) -> int:
         return dict(self.task_demos).get(task, self.demos)
 
     def steps_for(self, task: str) -> int:
         return dict(self.task_train_steps).get(task, self.train_steps)
+
+    def save_freq_for(self, task: str) -> int:
+        """`lerobot-train`'s `--save_freq` for `task`: the smallest multiple of `save_freq` that saves at
+        most `max_checkpoints` times, and never more rarely than once, at the end."""
+        steps = self.steps_for(task)
+        per_checkpoint = math.ceil(steps / self.max_checkpoints)
+        return min(steps, self.save_freq * math.ceil(per_checkpoint / self.save_freq))
 
 
 BUDGETS = {
@@ -270,7 +282,7 @@ BUDGETS = {
     # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
     # not be told from one episode's luck (docs, run Z). Seeds 1000-1049 hold the earlier runs' 1000-1019.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
-                   q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
+                   q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
                    force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
                    task_demos=((PUSHT, 400), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),

@@ -74,7 +74,8 @@ def _env_config(**overrides):
 def evaluate_modes(assets: Path, memory_dir: Path, seeds: list[int], max_steps: int) -> dict:
     from tqdm import tqdm
 
-    from lerobot_ragdiff.evaluation import PolicyRunner, aggregate, make_env, run_episode
+    from lerobot_ragdiff.env_factory import make_env
+    from lerobot_ragdiff.evaluation import PolicyRunner, aggregate, run_episode
 
     env_cfg = _env_config(episode_length=max_steps)
     env = make_env(env_cfg)
@@ -97,7 +98,8 @@ def evaluate_modes(assets: Path, memory_dir: Path, seeds: list[int], max_steps: 
 
 def recall_demo(assets: Path, work: Path, seed: int, max_steps: int) -> dict:
     """Trial 1: the user changes their mind at step 40 and says so. Trial 2: same user, nothing said."""
-    from lerobot_ragdiff.evaluation import PolicyRunner, make_env, run_episode
+    from lerobot_ragdiff.env_factory import make_env
+    from lerobot_ragdiff.evaluation import PolicyRunner, run_episode
 
     new_limit = 4500.0
     schedule = [{"step": 40, "force_threshold": new_limit}]
@@ -141,7 +143,8 @@ def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lerobot_ragdiff.evaluation import PolicyRunner, make_env, run_episode
+    from lerobot_ragdiff.env_factory import make_env
+    from lerobot_ragdiff.evaluation import PolicyRunner, run_episode
 
     modes = list(results)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))

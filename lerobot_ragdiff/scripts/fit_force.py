@@ -88,7 +88,8 @@ def main(argv: list[str] | None = None) -> None:
 
 def _fit_on_rollouts(policy, args) -> dict:
     from lerobot_ragdiff.bench.tasks import EVAL_N_ACTION_STEPS, make_env_config, parse_tasks
-    from lerobot_ragdiff.evaluation import PolicyRunner, make_env
+    from lerobot_ragdiff.env_factory import make_env
+    from lerobot_ragdiff.evaluation import PolicyRunner
     from lerobot_ragdiff.force_fit import collect_step_pairs, fit_step_force_head
 
     force_cap = _force_cap(policy, args.rollout_force_cap)  # before minutes of rollouts, not after
