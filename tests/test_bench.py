@@ -538,17 +538,16 @@ def test_a_long_schedule_saves_at_most_max_checkpoints_on_multiples_of_save_freq
     assert BUDGETS["smoke"].save_freq_for(PUSHT) == BUDGETS["smoke"].steps_for(PUSHT)
 
 
-def test_stages_run_one_torch_thread_but_training_gets_every_core(tmp_path, monkeypatch):
+
+def test_stages_run_one_torch_thread_unless_the_user_says_otherwise(tmp_path, monkeypatch):
     import sys
 
     from lerobot_ragdiff.bench.pipeline import run_logged
 
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     probe = [sys.executable, "-c", "import os; print('OMP', os.environ.get('OMP_NUM_THREADS'))"]
-    run_logged(probe, tmp_path / "eval.log", "probe")
-    run_logged(probe, tmp_path / "train.log", "probe", single_threaded=False)
-    assert "OMP 1" in (tmp_path / "eval.log").read_text()
-    assert "OMP None" in (tmp_path / "train.log").read_text()
-    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's setting wins
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    run_logged(probe, tmp_path / "default.log", "probe")
+    assert "OMP 1" in (tmp_path / "default.log").read_text()
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
     run_logged(probe, tmp_path / "user.log", "probe")
-    assert "OMP 3" in (tmp_path / "user.log").read_text()
+    assert "OMP 2" in (tmp_path / "user.log").read_text()

@@ -33,13 +33,13 @@ class StageError(RuntimeError):
     """A stage's subprocess failed; the message names the stage and its log."""
 
 
-def run_logged(args: list[str], log: Path, stage: str, single_threaded: bool = True) -> None:
-    """Run one stage's CLI, appending its output to `log`. Stages run one torch thread unless
-    `single_threaded` is False (training: torch's own default, every core), or OMP_NUM_THREADS says."""
+def run_logged(args: list[str], log: Path, stage: str) -> None:
+    """Run one stage's CLI, appending its output to `log`. One torch thread unless OMP_NUM_THREADS says
+    otherwise: two threads train 12 % faster on an idle 2-core machine, and 8 times slower when
+    anything else runs beside them (docs, run AE)."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"))
-    if single_threaded:
-        env.setdefault("OMP_NUM_THREADS", "1")
+    env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"),
+               OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     with log.open("a") as f:
         f.write(f"\n$ {' '.join(args)}\n")
         f.flush()
@@ -176,9 +176,7 @@ class TaskPipeline:
         else:
             shutil.rmtree(out, ignore_errors=True)  # a run killed before its first checkpoint
             args = self.train_args()
-        # The update is the step's cost under LeRobot 0.7 (its loader takes ~15 % of it in the main
-        # process), so training takes both cores and no loader workers (docs, run AE).
-        run_logged(args, self.logs / "train.log", f"training {self.task}", single_threaded=False)
+        run_logged(args, self.logs / "train.log", f"training {self.task}")
 
     def _force_fit(self) -> None:
         if not self.fits_force:

@@ -236,8 +236,8 @@ class Budget:
     episode_length: int | None  # None: each task's own length
     save_freq: int
     # DataLoader workers of `lerobot-train`. Under LeRobot 0.6 per-item loading took about 80 % of a
-    # step, and two workers halved it; under 0.7 a batch loads in ~40 ms in the main process, and the
-    # update's two torch threads run 12 % faster without workers beside them on 2 cores (run AE).
+    # step, and two workers beside the one-thread update halved it; under 0.7 they still save the
+    # ~40 ms a batch takes in the main process (docs, run AE).
     num_workers: int = 0
     # Updates of g_phi alone after training (`lerobot-ragdiff-fit-force`), for FORCE_FIT_TASKS.
     force_fit_steps: int = 0
@@ -282,7 +282,7 @@ BUDGETS = {
     # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
     # not be told from one episode's luck (docs, run Z). Seeds 1000-1049 hold the earlier runs' 1000-1019.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
-                   q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500,
+                   q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
                    force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
                    task_demos=((PUSHT, 400), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
