@@ -275,8 +275,8 @@ BUDGETS = {
     # 0.6 (run H; its per-item loading dominated) and about 5.5 under 0.7 (run AD), so the whole suite
     # does not fit one working session. The docs' figures come from bases trained with these entries:
     # MedicineHandover's in run C, BedBathing's (4,000 steps, chosen on validation episodes) in run E,
-    # ShelfCleaning's and Serving's in run H, DrinkFetching's (8,000 steps) in run I, PushT's (400
-    # demonstrations, 24,000 steps; 100 and 8,000 in runs D-AC) in run AD.
+    # ShelfCleaning's and Serving's in run H, DrinkFetching's (12,000 steps; 8,000 in runs I-AD) in
+    # run AE, PushT's (400 demonstrations, 24,000 steps; 100 and 8,000 in runs D-AC) in run AD.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos. Q1 has 50 episodes (20 before run Z): at 20 a success rate's standard error is up
     # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
@@ -288,7 +288,7 @@ BUDGETS = {
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 24_000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),
                                      ("Serving-v0", 2500), ("MedicineHandover-v0", 5000),
-                                     ("DrinkFetching-v0", 8000))),
+                                     ("DrinkFetching-v0", 12_000))),
 }
 
 
