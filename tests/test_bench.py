@@ -538,7 +538,6 @@ def test_a_long_schedule_saves_at_most_max_checkpoints_on_multiples_of_save_freq
     assert BUDGETS["smoke"].save_freq_for(PUSHT) == BUDGETS["smoke"].steps_for(PUSHT)
 
 
-
 def test_stages_run_one_torch_thread_unless_the_user_says_otherwise(tmp_path, monkeypatch):
     import sys
 
