@@ -35,8 +35,8 @@ class StageError(RuntimeError):
 
 def run_logged(args: list[str], log: Path, stage: str) -> None:
     """Run one stage's CLI, appending its output to `log`. One torch thread unless OMP_NUM_THREADS says
-    otherwise: two threads train 12 % faster on an idle 2-core machine, and 8 times slower when
-    anything else runs beside them (docs, run AE)."""
+    otherwise: two threads train 12 % faster on an idle 2-core machine, and trained 8 times slower
+    while a test run shared the cores (docs, run AE)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"),
                OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
