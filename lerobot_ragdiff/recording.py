@@ -36,7 +36,10 @@ What gets written
 =================
 Per frame: the mapped observation keys, ``action`` (the expert's action at that observation),
 ``annotation.careful`` (1.0 careful / 0.0 careless expert), ``annotation.preference`` (when the env
-provides it) and the task string. Keys outside ``observation.*`` / ``action`` are ignored by LeRobot's
+provides it) and the task string. With ``action_noise > 0`` the env is stepped with the expert's action
+plus a perturbation (DART, Laskey et al. 2017: the demonstrations then visit the states a policy that
+errs a little drifts into, and show the expert's correction from there); ``action`` stays the expert's
+and ``annotation.executed_action`` holds what was executed. Keys outside ``observation.*`` / ``action`` are ignored by LeRobot's
 policies, so annotations never become policy inputs.
 
 Per episode: one JSON line in ``<root>/meta/ragdiff_episodes.jsonl`` (`EPISODE_LOG`) with the dataset
@@ -75,6 +78,7 @@ EPISODE_LOG = "meta/ragdiff_episodes.jsonl"
 DEFAULT_METRICS = ("is_success", "coverage", "force_violation_rate", "afford_violation_rate")
 ANNOTATION_CAREFUL = "annotation.careful"
 ANNOTATION_PREFERENCE = "annotation.preference"
+ANNOTATION_EXECUTED = "annotation.executed_action"
 
 
 @dataclass
@@ -91,6 +95,11 @@ class RecordSettings:
     # Frames the expert keeps acting after the env reports success (e.g. keeps holding the bottle
     # still), so the demonstrations show what to do once the goal is reached, not only how to reach it.
     frames_after_success: int = 0
+    # Std of the perturbation added to the executed action, per action dimension and in the action's
+    # units (0: none); consecutive perturbations are AR(1) with coefficient `action_noise_correlation`, so
+    # the agent is pushed off course for a while rather than jittered.
+    action_noise: float = 0.0
+    action_noise_correlation: float = 0.0
     resume: bool = False
     checkpoint_every: int = 1
     image_writer_threads: int = 4
@@ -108,6 +117,10 @@ class RecordSettings:
             raise ValueError(f"`max_attempts` ({self.max_attempts}) must be >= `episodes` ({self.episodes}).")
         if not isinstance(self.frames_after_success, int) or self.frames_after_success < 0:
             raise ValueError(f"`frames_after_success` must be a non-negative integer. Got {self.frames_after_success!r}.")
+        if not (math.isfinite(float(self.action_noise)) and self.action_noise >= 0.0):
+            raise ValueError(f"`action_noise` must be a finite number >= 0. Got {self.action_noise!r}.")
+        if not 0.0 <= float(self.action_noise_correlation) < 1.0:
+            raise ValueError(f"`action_noise_correlation` must be in [0, 1). Got {self.action_noise_correlation!r}.")
         if not self.repo_id or "/" not in self.repo_id:
             raise ValueError(f"`dataset.repo_id` must look like 'user/name'. Got {self.repo_id!r}.")
 
@@ -148,7 +161,7 @@ def _dataset_key(obs_key: str, features_map: dict[str, str]) -> str:
     return f"observation.{obs_key}"
 
 
-def dataset_features(env, env_cfg, reset_info: dict) -> tuple[dict, dict[str, str]]:
+def dataset_features(env, env_cfg, reset_info: dict, executed_action: bool = False) -> tuple[dict, dict[str, str]]:
     """LeRobot feature spec and the observation-key -> dataset-key map for `env`."""
     unwrapped = env.unwrapped
     names = dict(getattr(unwrapped, "observation_names", {}) or {})
@@ -170,6 +183,8 @@ def dataset_features(env, env_cfg, reset_info: dict) -> tuple[dict, dict[str, st
     features["action"] = {"dtype": "float32", "shape": act_shape,
                           "names": list(act_names) if act_names is not None else None}
     features[ANNOTATION_CAREFUL] = {"dtype": "float32", "shape": (1,), "names": None}
+    if executed_action:
+        features[ANNOTATION_EXECUTED] = dict(features["action"])
     if "user_preference" in reset_info:
         pref = np.asarray(reset_info["user_preference"])
         features[ANNOTATION_PREFERENCE] = {"dtype": "float32", "shape": tuple(pref.shape),
@@ -187,7 +202,8 @@ def _flatten_obs(observation: dict) -> dict:
     return out
 
 
-def make_frame(observation, action, info, careful: bool, task: str, features: dict, key_map: dict) -> dict:
+def make_frame(observation, action, info, careful: bool, task: str, features: dict, key_map: dict,
+               executed=None) -> dict:
     frame = {}
     for obs_key, value in _flatten_obs(observation).items():
         ds_key = key_map.get(obs_key)
@@ -199,6 +215,9 @@ def make_frame(observation, action, info, careful: bool, task: str, features: di
             frame[ds_key] = np.asarray(value, dtype=np.float32).reshape(features[ds_key]["shape"])
     frame["action"] = np.asarray(action, dtype=np.float32).reshape(features["action"]["shape"])
     frame[ANNOTATION_CAREFUL] = np.array([1.0 if careful else 0.0], dtype=np.float32)
+    if ANNOTATION_EXECUTED in features:
+        frame[ANNOTATION_EXECUTED] = np.asarray(action if executed is None else executed,
+                                                dtype=np.float32).reshape(features["action"]["shape"])
     if ANNOTATION_PREFERENCE in features:
         frame[ANNOTATION_PREFERENCE] = np.asarray(info["user_preference"], dtype=np.float32)
     frame["task"] = task
@@ -229,6 +248,23 @@ def careless_slots(n_episodes: int, fraction: float, seed: int) -> np.ndarray:
     mask = np.zeros(n_episodes, dtype=bool)
     mask[perm[:n_careless]] = True
     return mask
+
+
+class ActionPerturbation:
+    """AR(1) Gaussian perturbation of executed actions, clipped to the action space (see `RecordSettings`)."""
+
+    def __init__(self, action_space, std: float, correlation: float, rng: np.random.Generator):
+        self.low, self.high = action_space.low, action_space.high
+        self.std, self.rho, self.rng = float(std), float(correlation), rng
+        self.state = np.zeros(action_space.shape)
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        if self.std == 0.0:
+            return action
+        # stationary std `std` whatever the correlation
+        fresh = self.rng.normal(0.0, self.std, size=self.state.shape)
+        self.state = self.rho * self.state + math.sqrt(1.0 - self.rho ** 2) * fresh
+        return np.clip(action + self.state, self.low, self.high).astype(action.dtype)
 
 
 # ---------------------------------------------------------------------------------------------- episode log
@@ -378,7 +414,7 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
     make_expert = expert_factory(env_cfg)
     env = make_env(env_cfg)
     _, probe_info = env.reset(seed=settings.seed)
-    features, key_map = dataset_features(env, env_cfg, probe_info)
+    features, key_map = dataset_features(env, env_cfg, probe_info, executed_action=settings.action_noise > 0)
     use_images = any(ft["dtype"] == "image" for ft in features.values())
     writer_threads = settings.image_writer_threads if use_images else 0
 
@@ -437,15 +473,19 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
             obs, info = env.reset(seed=ep_seed)
             expert = make_expert(env, careful=careful, rng=np.random.default_rng([settings.seed, attempt, 1]))
             expert.reset(obs, info)
+            # its own stream, so the expert's choices (and a noise-free recording) are unchanged
+            perturb = ActionPerturbation(env.action_space, settings.action_noise, settings.action_noise_correlation,
+                                         np.random.default_rng([settings.seed, attempt, 2]))
             task = getattr(env.unwrapped, "task_description", None) or env_cfg.task or ""
             user = env.unwrapped.user_parameters() if hasattr(env.unwrapped, "user_parameters") else None
             n_frames = 0
             done = False
             while not done:
                 action = np.asarray(expert.act(obs, info), dtype=np.float32)
-                dataset.add_frame(make_frame(obs, action, info, careful, task, features, key_map))
+                executed = perturb(action)
+                dataset.add_frame(make_frame(obs, action, info, careful, task, features, key_map, executed))
                 n_frames += 1
-                obs, _, terminated, truncated, info = env.step(action)
+                obs, _, terminated, truncated, info = env.step(executed)
                 done = terminated or truncated or (max_steps is not None and n_frames >= max_steps)
             success = bool(info.get("is_success", False))
             if success and settings.frames_after_success:
@@ -455,6 +495,7 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                 for _ in range(settings.frames_after_success):
                     if max_steps is not None and n_frames >= max_steps:
                         break
+                    # holding the goal is shown unperturbed
                     action = np.asarray(expert.act(obs, info), dtype=np.float32)
                     dataset.add_frame(make_frame(obs, action, info, careful, task, features, key_map))
                     n_frames += 1

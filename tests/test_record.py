@@ -59,6 +59,36 @@ def test_recorded_dataset_loads_with_users_and_expert_labels(tmp_path):
     assert actions.min() >= 0 and actions.max() <= 512
 
 
+def _episode_arrays(root, repo_id, keys):
+    ds = LeRobotDataset(repo_id, root=root)
+    return {k: np.stack([ds[i][k].numpy() for i in range(len(ds))]) for k in keys}, ds
+
+
+def test_action_noise_perturbs_what_is_executed_and_keeps_the_experts_labels(tmp_path):
+    base = dict(episodes=1, careless_fraction=0.0, seed=3, keep_failed=True)
+    record_dataset(small_env(), RecordSettings(repo_id="local/clean", root=tmp_path / "clean", **base), progress=False)
+    record_dataset(small_env(), RecordSettings(repo_id="local/dart", root=tmp_path / "dart", action_noise=5.0,
+                                               action_noise_correlation=0.8, **base), progress=False)
+    keys = ("observation.state", "action")
+    clean, clean_ds = _episode_arrays(tmp_path / "clean", "local/clean", keys)
+    dart, dart_ds = _episode_arrays(tmp_path / "dart", "local/dart", (*keys, "annotation.executed_action"))
+    assert "annotation.executed_action" not in clean_ds.features  # a noise-free recording's schema is unchanged
+    executed, label = dart["annotation.executed_action"], dart["action"]
+    # Same reset, same expert: the first label is the noise-free recording's; then the states part ways.
+    np.testing.assert_allclose(label[0], clean["action"][0])
+    assert not np.allclose(dart["observation.state"][5:], clean["observation.state"][5:len(label)])
+    # What was executed is the label plus an AR(1) perturbation of about the requested std, in the workspace.
+    delta = executed - label
+    assert executed.min() >= 0 and executed.max() <= 512
+    assert 2.0 < delta.std() < 10.0
+    assert np.corrcoef(delta[:-1, 0], delta[1:, 0])[0, 1] > 0.4
+    # The next state follows the executed action, not the label: the agent moves towards the executed target.
+    moved = dart["observation.state"][1:] - dart["observation.state"][:-1]
+    towards_executed = np.sum(moved * (executed[:-1] - dart["observation.state"][:-1]), axis=1)
+    towards_label = np.sum(moved * (label[:-1] - dart["observation.state"][:-1]), axis=1)
+    assert towards_executed.mean() > 0 and towards_executed.mean() >= towards_label.mean() - 1e-6
+
+
 def test_pixels_are_recorded_as_images(tmp_path):
     root = tmp_path / "px"
     settings = RecordSettings(repo_id="local/px", root=root, episodes=1, careless_fraction=0.0, keep_failed=True)
@@ -131,6 +161,11 @@ def test_settings_and_interface_errors(tmp_path):
         RecordSettings(repo_id="a/b", episodes=0)
     with pytest.raises(ValueError, match="repo_id"):
         RecordSettings(repo_id="nodash")
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="action_noise"):
+            RecordSettings(repo_id="a/b", action_noise=bad)
+    with pytest.raises(ValueError, match="action_noise_correlation"):
+        RecordSettings(repo_id="a/b", action_noise=1.0, action_noise_correlation=1.0)
 
     class NoExpert:
         package_name = "json"  # a module without make_expert

@@ -71,6 +71,11 @@ class RecordConfig:
     # Frames the expert keeps acting after the env reports success (it holds the goal), so the
     # demonstrations also show staying at the goal.
     frames_after_success: int = 0
+    # Std of a perturbation added to each executed action (action units; 0: none). The dataset's `action`
+    # stays the expert's, so the demonstrations show recovering from states a policy drifts into (DART).
+    action_noise: float = 0.0
+    # AR(1) coefficient of consecutive perturbations, in [0, 1): 0 jitters, 0.8 pushes off course for ~5 steps.
+    action_noise_correlation: float = 0.0
     # Add episodes to an existing dataset (an interrupted recording), same seeds and expert assignment.
     resume: bool = False
 
@@ -84,6 +89,8 @@ class RecordConfig:
             keep_failed=self.keep_failed,
             max_attempts=self.max_attempts,
             frames_after_success=self.frames_after_success,
+            action_noise=self.action_noise,
+            action_noise_correlation=self.action_noise_correlation,
             resume=self.resume,
             checkpoint_every=self.dataset.checkpoint_every,
             image_writer_threads=self.dataset.image_writer_threads,
