@@ -36,11 +36,13 @@ What gets written
 =================
 Per frame: the mapped observation keys, ``action`` (the expert's action at that observation),
 ``annotation.careful`` (1.0 careful / 0.0 careless expert), ``annotation.preference`` (when the env
-provides it) and the task string. With ``action_noise > 0`` the env is stepped with the expert's action
-plus a perturbation (DART, Laskey et al. 2017: the demonstrations then visit the states a policy that
-errs a little drifts into, and show the expert's correction from there); ``action`` stays the expert's
-and ``annotation.executed_action`` holds what was executed. Keys outside ``observation.*`` / ``action`` are ignored by LeRobot's
+provides it) and the task string. Keys outside ``observation.*`` / ``action`` are ignored by LeRobot's
 policies, so annotations never become policy inputs.
+
+With ``action_noise > 0`` the env is stepped with the expert's action plus a perturbation (DART, Laskey
+et al. 2017: the demonstrations then visit the states a policy that errs a little drifts into, and show
+the expert's correction from there); ``action`` stays the expert's and ``annotation.executed_action``
+holds what was executed.
 
 Per episode: one JSON line in ``<root>/meta/ragdiff_episodes.jsonl`` (`EPISODE_LOG`) with the dataset
 episode index, the env seed, the expert variant, the task, ``user_parameters()`` and the metrics.
@@ -429,6 +431,9 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
         missing = set(features) - set(dataset.features)
         if missing:
             raise ValueError(f"The dataset at {root} lacks features {sorted(missing)}: not the same env config?")
+        if (ANNOTATION_EXECUTED in dataset.features) != (settings.action_noise > 0):
+            recorded = "with" if ANNOTATION_EXECUTED in dataset.features else "without"
+            raise ValueError(f"The dataset at {root} was recorded {recorded} --action_noise; resume it the same way.")
         records = _trim_log(root, dataset.meta.total_episodes)
         saved = dataset.meta.total_episodes
         attempt = max((r["attempt"] for r in records), default=-1) + 1

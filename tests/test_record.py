@@ -87,6 +87,11 @@ def test_action_noise_perturbs_what_is_executed_and_keeps_the_experts_labels(tmp
     towards_executed = np.sum(moved * (executed[:-1] - dart["observation.state"][:-1]), axis=1)
     towards_label = np.sum(moved * (label[:-1] - dart["observation.state"][:-1]), axis=1)
     assert towards_executed.mean() > 0 and towards_executed.mean() >= towards_label.mean() - 1e-6
+    # Resuming without the noise would mix two kinds of episodes: refused, and the saved episode stays.
+    with pytest.raises(ValueError, match="action_noise"):
+        record_dataset(small_env(), RecordSettings(repo_id="local/dart", root=tmp_path / "dart", resume=True,
+                                                   **(base | {"episodes": 2})), progress=False)
+    assert LeRobotDataset("local/dart", root=tmp_path / "dart").num_episodes == 1
 
 
 def test_pixels_are_recorded_as_images(tmp_path):
