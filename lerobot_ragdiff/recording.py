@@ -431,7 +431,7 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
         missing = set(features) - set(dataset.features)
         if missing:
             raise ValueError(f"The dataset at {root} lacks features {sorted(missing)}: not the same env config?")
-        if (ANNOTATION_EXECUTED in dataset.features) != (settings.action_noise > 0):
+        if (ANNOTATION_EXECUTED in dataset.features) != (ANNOTATION_EXECUTED in features):
             recorded = "with" if ANNOTATION_EXECUTED in dataset.features else "without"
             raise ValueError(f"The dataset at {root} was recorded {recorded} --action_noise; resume it the same way.")
         records = _trim_log(root, dataset.meta.total_episodes)
