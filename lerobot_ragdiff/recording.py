@@ -44,6 +44,14 @@ et al. 2017: the demonstrations then visit the states a policy that errs a littl
 the expert's correction from there); ``action`` stays the expert's and ``annotation.executed_action``
 holds what was executed.
 
+With ``dagger_policy_path`` (DAgger, Ross et al. 2011) the env is stepped with a trained policy's
+actions (``dp`` sampling) and the expert, built with ``make_expert(env, careful, rng, relabel=True)``,
+labels every state the policy visits: ``action`` is what the expert would do there and
+``annotation.executed_action`` what the policy did. With probability ``dagger_expert_fraction`` (DAgger's
+beta) a step executes the expert's action instead. Every episode is saved, whatever its outcome: the
+outcome is the policy's, and the labels are the expert's either way. An env package whose
+``make_expert`` takes no ``relabel`` cannot be recorded this way.
+
 Per episode: one JSON line in ``<root>/meta/ragdiff_episodes.jsonl`` (`EPISODE_LOG`) with the dataset
 episode index, the env seed, the expert variant, the task, ``user_parameters()`` and the metrics.
 It is pushed to the Hub with the dataset; `load_episode_log` reads it back.
@@ -59,7 +67,9 @@ an interrupted recording where it stopped (same seeds, same careful/careless ass
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
+import inspect
 import json
 import logging
 import math
@@ -102,11 +112,21 @@ class RecordSettings:
     # the agent is pushed off course for a while rather than jittered.
     action_noise: float = 0.0
     action_noise_correlation: float = 0.0
+    # DAgger: a policy checkpoint (a `pretrained_model` folder) whose actions are executed while the
+    # expert labels the states it visits; each step executes the expert's action instead with
+    # probability `dagger_expert_fraction` (DAgger's beta).
+    dagger_policy_path: str | Path | None = None
+    dagger_expert_fraction: float = 0.0
     resume: bool = False
     checkpoint_every: int = 1
     image_writer_threads: int = 4
     push_to_hub: bool = False
     private: bool = False
+
+    @property
+    def executes_other_actions(self) -> bool:
+        """Whether the env is stepped with actions other than the labels (noise or a DAgger policy)."""
+        return self.action_noise > 0 or self.dagger_policy_path is not None
 
     def __post_init__(self):
         if not isinstance(self.episodes, int) or self.episodes <= 0:
@@ -123,13 +143,20 @@ class RecordSettings:
             raise ValueError(f"`action_noise` must be a finite number >= 0. Got {self.action_noise!r}.")
         if not 0.0 <= float(self.action_noise_correlation) < 1.0:
             raise ValueError(f"`action_noise_correlation` must be in [0, 1). Got {self.action_noise_correlation!r}.")
+        if not 0.0 <= float(self.dagger_expert_fraction) <= 1.0:
+            raise ValueError(f"`dagger_expert_fraction` must be in [0, 1]. Got {self.dagger_expert_fraction!r}.")
+        if self.dagger_policy_path is not None and not (Path(self.dagger_policy_path) / "config.json").is_file():
+            raise FileNotFoundError(
+                f"`dagger_policy_path` {str(self.dagger_policy_path)!r} is not a policy checkpoint (no config.json "
+                "in it); pass a `pretrained_model` folder.")
         if not self.repo_id or "/" not in self.repo_id:
             raise ValueError(f"`dataset.repo_id` must look like 'user/name'. Got {self.repo_id!r}.")
 
 
 # ---------------------------------------------------------------------------------------------- env side
-def expert_factory(env_cfg) -> Callable:
-    """The env package's ``make_expert(env, careful, rng)``."""
+def expert_factory(env_cfg, relabel: bool = False) -> Callable:
+    """The env package's ``make_expert(env, careful, rng)``; with `relabel`, one that labels the states
+    another controller drives (``make_expert(..., relabel=True)``)."""
     module = importlib.import_module(env_cfg.package_name)
     factory = getattr(module, "make_expert", None)
     if not callable(factory):
@@ -137,7 +164,14 @@ def expert_factory(env_cfg) -> Callable:
             f"Env package '{env_cfg.package_name}' has no `make_expert(env, careful, rng)`: it cannot be "
             "recorded (see lerobot_ragdiff.recording for the interface)."
         )
-    return factory
+    if not relabel:
+        return factory
+    if "relabel" not in inspect.signature(factory).parameters:
+        raise TypeError(
+            f"Env package '{env_cfg.package_name}''s `make_expert` takes no `relabel`: its expert cannot "
+            "label a policy's states, so it cannot be recorded with a DAgger policy."
+        )
+    return functools.partial(factory, relabel=True)
 
 
 def _obs_items(observation_space) -> list[tuple[str, Any]]:
@@ -267,6 +301,35 @@ class ActionPerturbation:
         fresh = self.rng.normal(0.0, self.std, size=self.state.shape)
         self.state = self.rho * self.state + math.sqrt(1.0 - self.rho ** 2) * fresh
         return np.clip(action + self.state, self.low, self.high).astype(action.dtype)
+
+
+class PolicyExecutor:
+    """DAgger's executed policy: a trained policy's action or, with probability `expert_fraction`, the
+    expert's (see `RecordSettings`)."""
+
+    def __init__(self, runner, expert_fraction: float):
+        self.runner, self.expert_fraction = runner, float(expert_fraction)
+        self.rng = np.random.default_rng(0)
+
+    @classmethod
+    def from_pretrained(cls, path, env_cfg, expert_fraction: float) -> "PolicyExecutor":
+        from .evaluation import PolicyRunner
+
+        return cls(PolicyRunner.from_pretrained(path, env_cfg, sampler="dp"), expert_fraction)
+
+    def reset(self, rng: np.random.Generator, noise_seed: int) -> None:
+        import torch
+
+        self.runner.policy.reset()
+        torch.manual_seed(noise_seed)  # the episode's sampling noise, as `evaluation.run_episode` seeds it
+        self.rng = rng
+
+    def __call__(self, observation: dict, task: str, expert_action: np.ndarray) -> np.ndarray:
+        # the policy acts every step, so its observation history and action queue stay those of a rollout
+        action = np.asarray(self.runner.act(observation, task), dtype=np.float32)
+        if self.expert_fraction > 0 and self.rng.random() < self.expert_fraction:
+            return expert_action
+        return action
 
 
 # ---------------------------------------------------------------------------------------------- episode log
@@ -413,10 +476,14 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
     from tqdm.auto import tqdm
 
     root = Path(settings.root) if settings.root is not None else HF_LEROBOT_HOME / settings.repo_id
-    make_expert = expert_factory(env_cfg)
+    dagger = settings.dagger_policy_path is not None
+    make_expert = expert_factory(env_cfg, relabel=dagger)
     env = make_env(env_cfg)
     _, probe_info = env.reset(seed=settings.seed)
-    features, key_map = dataset_features(env, env_cfg, probe_info, executed_action=settings.action_noise > 0)
+    features, key_map = dataset_features(env, env_cfg, probe_info,
+                                         executed_action=settings.executes_other_actions)
+    executor = (PolicyExecutor.from_pretrained(settings.dagger_policy_path, env_cfg, settings.dagger_expert_fraction)
+                if dagger else None)
     use_images = any(ft["dtype"] == "image" for ft in features.values())
     writer_threads = settings.image_writer_threads if use_images else 0
 
@@ -433,7 +500,8 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
             raise ValueError(f"The dataset at {root} lacks features {sorted(missing)}: not the same env config?")
         if (ANNOTATION_EXECUTED in dataset.features) != (ANNOTATION_EXECUTED in features):
             recorded = "with" if ANNOTATION_EXECUTED in dataset.features else "without"
-            raise ValueError(f"The dataset at {root} was recorded {recorded} --action_noise; resume it the same way.")
+            raise ValueError(f"The dataset at {root} was recorded {recorded} executed actions other than the "
+                             "labels (--action_noise, --dagger.policy_path); resume it the same way.")
         records = _trim_log(root, dataset.meta.total_episodes)
         saved = dataset.meta.total_episodes
         attempt = max((r["attempt"] for r in records), default=-1) + 1
@@ -482,12 +550,14 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
             perturb = ActionPerturbation(env.action_space, settings.action_noise, settings.action_noise_correlation,
                                          np.random.default_rng([settings.seed, attempt, 2]))
             task = getattr(env.unwrapped, "task_description", None) or env_cfg.task or ""
+            if executor is not None:
+                executor.reset(np.random.default_rng([settings.seed, attempt, 3]), ep_seed)
             user = env.unwrapped.user_parameters() if hasattr(env.unwrapped, "user_parameters") else None
             n_frames = 0
             done = False
             while not done:
                 action = np.asarray(expert.act(obs, info), dtype=np.float32)
-                executed = perturb(action)
+                executed = perturb(action if executor is None else executor(obs, task, action))
                 dataset.add_frame(make_frame(obs, action, info, careful, task, features, key_map, executed))
                 n_frames += 1
                 obs, _, terminated, truncated, info = env.step(executed)
@@ -506,7 +576,7 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                     n_frames += 1
                     obs, _, _, _, info = env.step(action)
                 info = success_info
-            if success or settings.keep_failed:
+            if success or settings.keep_failed or dagger:
                 dataset.save_episode()
                 record = {
                     "episode_index": saved,

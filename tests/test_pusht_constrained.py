@@ -389,3 +389,30 @@ def test_expert_is_multimodal_and_careful_respects_the_region():
         trajectories.append(np.array(traj))
         assert info["afford_violation_rate"] == 0.0
     assert np.abs(trajectories[0] - trajectories[1]).max() > 20.0  # different pushes for different rngs
+
+
+def test_relabelling_expert_plans_again_once_another_controller_leaves_its_push():
+    """DAgger labels: the default expert finishes an open-loop push wherever the agent is; with relabel=True
+    it plans again from the agent's real position once a controller has dragged it off the push."""
+    labels = {}
+    for relabel in (False, True):
+        env = gym.make(ENV_ID, force_threshold=math.inf, n_regions=0)
+        obs, info = env.reset(seed=1000)
+        expert = make_expert(env, careful=True, rng=0, relabel=relabel)
+        expert.reset(obs, info)
+        for _ in range(200):  # the expert drives until it pushes
+            obs, _, _, _, info = env.step(expert.act(obs, info))
+            if expert.mode == "push" and len(expert.push_actions) >= 3:
+                break
+        assert expert.mode == "push"
+        stale = expert.push_actions[0].copy()
+        corner = np.array([60.0, 60.0], dtype=np.float32)
+        for _ in range(3):  # another controller drags the agent away
+            obs, _, _, _, info = env.step(corner)
+        agent = np.array(env.unwrapped.agent.position)
+        assert np.linalg.norm(agent - stale) > 25.0
+        labels[relabel] = (expert.act(obs, info), stale, expert.mode)
+    action, stale, _ = labels[False]
+    np.testing.assert_allclose(action, np.clip(stale, 0, 512))  # open loop: the stale push target
+    action, stale, mode = labels[True]
+    assert mode == "approach" and np.linalg.norm(action - np.clip(stale, 0, 512)) > 1.0

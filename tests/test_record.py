@@ -94,6 +94,56 @@ def test_action_noise_perturbs_what_is_executed_and_keeps_the_experts_labels(tmp
     assert LeRobotDataset("local/dart", root=tmp_path / "dart").num_episodes == 1
 
 
+DEMO_CHECKPOINT = Path(recording.__file__).parent / "demo_assets" / "checkpoint"
+
+
+def test_dagger_executes_the_policys_rollout_and_labels_it_with_the_expert(tmp_path):
+    from lerobot_ragdiff.evaluation import PolicyRunner, run_episode
+    from lerobot_ragdiff.env_factory import make_env
+
+    base = dict(episodes=1, careless_fraction=0.0, seed=3)
+    record_dataset(small_env(), RecordSettings(repo_id="local/clean", root=tmp_path / "clean", keep_failed=True,
+                                               **base), progress=False)
+    # keep_failed is not needed: the outcome is the policy's, so every DAgger episode is saved
+    record_dataset(small_env(), RecordSettings(repo_id="local/dagger", root=tmp_path / "dagger",
+                                               dagger_policy_path=DEMO_CHECKPOINT, **base), progress=False)
+    keys = ("observation.state", "action", "annotation.executed_action")
+    clean, _ = _episode_arrays(tmp_path / "clean", "local/clean", keys[:2])
+    dagger, _ = _episode_arrays(tmp_path / "dagger", "local/dagger", keys)
+    # What ran is the policy's own rollout from the same reset and sampling seed ...
+    runner = PolicyRunner.from_pretrained(DEMO_CHECKPOINT, small_env(), sampler="dp")
+    rollout = []
+    run_episode(runner, make_env(small_env()), seed=3, act_hook=lambda obs, a: rollout.append(a) or a)
+    np.testing.assert_allclose(dagger["annotation.executed_action"], np.stack(rollout), atol=1e-4)
+    # ... and the labels are the expert's: its first is the demonstration's, then it answers the policy's states.
+    label, executed = dagger["action"], dagger["annotation.executed_action"]
+    np.testing.assert_allclose(label[0], clean["action"][0])
+    assert np.linalg.norm(label - executed, axis=1).mean() > 5.0
+    assert load_episode_log(tmp_path / "dagger")[0]["seed"] == 3
+    # beta = 1: every step executes the expert's action, the label
+    record_dataset(small_env(), RecordSettings(repo_id="local/beta1", root=tmp_path / "beta1", dagger_expert_fraction=1.0,
+                                               dagger_policy_path=DEMO_CHECKPOINT, **base), progress=False)
+    beta1, _ = _episode_arrays(tmp_path / "beta1", "local/beta1", keys)
+    np.testing.assert_array_equal(beta1["annotation.executed_action"], beta1["action"])
+    # Resuming without the policy would mix two kinds of episodes: refused, and the saved episode stays.
+    with pytest.raises(ValueError, match="dagger.policy_path"):
+        record_dataset(small_env(), RecordSettings(repo_id="local/dagger", root=tmp_path / "dagger", resume=True,
+                                                   **(base | {"episodes": 2})), progress=False)
+    assert LeRobotDataset("local/dagger", root=tmp_path / "dagger").num_episodes == 1
+
+
+def test_dagger_settings_and_an_expert_that_cannot_relabel(tmp_path):
+    from gym_caregiving.env_config import CaregivingEnvConfig
+
+    for bad in (-0.1, 1.5, math.nan):
+        with pytest.raises(ValueError, match="dagger_expert_fraction"):
+            RecordSettings(repo_id="a/b", dagger_policy_path=DEMO_CHECKPOINT, dagger_expert_fraction=bad)
+    with pytest.raises(FileNotFoundError, match="not a policy checkpoint"):
+        RecordSettings(repo_id="a/b", dagger_policy_path=tmp_path)
+    with pytest.raises(TypeError, match="relabel"):
+        recording.expert_factory(CaregivingEnvConfig(task="Serving-v0", obs_type="state"), relabel=True)
+
+
 def test_pixels_are_recorded_as_images(tmp_path):
     root = tmp_path / "px"
     settings = RecordSettings(repo_id="local/px", root=root, episodes=1, careless_fraction=0.0, keep_failed=True)

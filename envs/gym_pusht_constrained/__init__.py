@@ -27,11 +27,12 @@ if ENV_ID not in registry:
     )
 
 
-def make_expert(env, careful: bool = True, rng=None):
-    """The scripted expert for this env (recorder interface, see ``lerobot_ragdiff.recording``)."""
+def make_expert(env, careful: bool = True, rng=None, relabel: bool = False):
+    """The scripted expert for this env (recorder interface, see ``lerobot_ragdiff.recording``);
+    ``relabel=True`` labels states a policy drives (DAgger)."""
     from .expert import PushTExpert
 
-    return PushTExpert(env, careful=careful, rng=rng)
+    return PushTExpert(env, careful=careful, rng=rng, relabel=relabel)
 
 
 __all__ = ["ENV_ID", "make_expert"]

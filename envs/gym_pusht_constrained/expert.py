@@ -18,6 +18,12 @@ ignores both (straight to the contact, fast pushes). On plain PushT the two beha
 
 The expert reads the env's true state (it is a scripted demonstrator, not a policy) and the user's true
 preference (``env.unwrapped.user``); it never changes the env it acts in.
+
+With ``relabel=True`` it labels states that another controller drives (DAgger: a policy's rollout). Its
+pushes are open-loop action sequences simulated from the pre-contact point, so it plans again as soon as
+the agent has left them: more than ``PUSH_TRACKING_TOLERANCE`` px from the last push target (its own
+pushes lag by at most ~14 px), an approach whose next leg is no longer free, or an approach that ran out
+of steps short of the pre-contact point (the default pushes from wherever it got to).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from .regions import union_sdf, union_sdf_array
 
 AGENT_RADIUS = 15.0
 WALL_LO, WALL_HI = 22.0, 490.0  # agent centre limits (walls at 5 and 506, agent radius 15)
+PUSH_TRACKING_TOLERANCE = 25.0  # px; see `relabel`
 
 
 def _rot(theta: float) -> np.ndarray:
@@ -164,6 +171,8 @@ class PushTExpert:
         force_margin: the careful expert keeps simulated peak forces under force_margin x threshold.
         n_candidates: push primitives simulated per decision.
         top_k: the choice is made at random among the top_k candidates (softmax on score).
+        relabel: plan again whenever the agent has left the plan (see the module docstring), for labelling
+            states that another controller drives.
     """
 
     def __init__(
@@ -177,6 +186,7 @@ class PushTExpert:
         n_candidates: int = 48,
         top_k: int = 4,
         temperature: float = 0.15,
+        relabel: bool = False,
     ):
         self.env = env.unwrapped
         self.careful = bool(careful)
@@ -187,6 +197,7 @@ class PushTExpert:
         self.n_candidates = int(n_candidates)
         self.top_k = int(top_k)
         self.temperature = float(temperature)
+        self.relabel = bool(relabel)
         self.sim = PushTConstrainedEnv(obs_type="environment_state_agent_pos", force_threshold=math.inf,
                                        n_regions=0, max_regions=0)
         self.sim.reset(seed=0)
@@ -203,6 +214,7 @@ class PushTExpert:
         self.pre_contact = None
         self.steps_in_mode = 0
         self.planned_block = None
+        self.last_target = None
 
     def act(self, observation=None, info=None) -> np.ndarray:
         env = self.env
@@ -210,21 +222,38 @@ class PushTExpert:
         block = (np.array(env.block.position), float(env.block.angle))
         if self.mode == "approach" and self._block_moved(block):
             self.mode = "plan"  # something bumped the T: the plan is stale
+        if self.relabel and self._left_plan(agent, block):
+            self.mode = "plan"
         if self.mode == "plan":
             self._plan(agent, block)
         self.steps_in_mode += 1
+        action = agent
         if self.mode == "approach":
-            if np.linalg.norm(agent - self.pre_contact) < 5.0 or self.steps_in_mode > 40:
+            if np.linalg.norm(agent - self.pre_contact) < 5.0 or (self.steps_in_mode > 40 and not self.relabel):
                 self.mode = "push"
                 self.steps_in_mode = 1
+            elif self.steps_in_mode > 40:  # relabel: never push from short of the pre-contact point
+                self._plan(agent, block)
+                self.steps_in_mode = 1
+                action = self._approach_action(agent)
             else:
-                return self._approach_action(agent)
+                action = self._approach_action(agent)
         if self.mode == "push":
             action = self.push_actions.pop(0)
             if not self.push_actions:
                 self.mode = "plan"
-            return np.clip(action, 0.0, 512.0).astype(np.float32)
-        return np.clip(agent, 0.0, 512.0).astype(np.float32)
+        self.last_target = np.clip(action, 0.0, 512.0).astype(np.float32)
+        return self.last_target
+
+    def _left_plan(self, agent, block) -> bool:
+        """Whether a controller other than the expert has taken the agent off its plan (`relabel`)."""
+        if self.mode == "push":
+            return self.last_target is None or np.linalg.norm(agent - self.last_target) > PUSH_TRACKING_TOLERANCE
+        if self.mode == "approach":
+            _, regions = self._user()
+            target = self.path[0] if self.path else self.pre_contact
+            return not self._segment_free(agent, np.asarray(target, dtype=float), block, regions)
+        return False
 
     # ------------------------------------------------------------------ constraints of the user
     def _user(self):

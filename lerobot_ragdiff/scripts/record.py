@@ -9,6 +9,10 @@ Example (constrained PushT, 30 % careless demonstrations)::
 Flags follow LeRobot's ``--key=value`` style (draccus); ``--help`` lists them. Every ``--env.*`` flag of
 ``lerobot-eval`` works here too. Any env that follows the interface of ``lerobot_ragdiff.recording``
 can be recorded (``--env.type=caregiving ...``).
+
+DAgger: ``--dagger.policy_path=outputs/train/checkpoints/last/pretrained_model`` executes that policy and
+records what the expert would do at each state it visits (``--dagger.expert_fraction`` mixes in the
+expert's own actions); merge the result with the demonstrations and train again.
 """
 
 
@@ -55,6 +59,15 @@ class RecordDatasetConfig:
 
 
 @dataclass
+class DaggerConfig:
+    # A policy checkpoint (`pretrained_model` folder) whose actions are executed while the expert labels
+    # the states it visits (DAgger). Every episode is saved, whatever the policy's outcome.
+    policy_path: str | None = None
+    # Probability that a step executes the expert's action instead of the policy's (DAgger's beta).
+    expert_fraction: float = 0.0
+
+
+@dataclass
 class RecordConfig:
     env: EnvConfig
     dataset: RecordDatasetConfig = field(default_factory=RecordDatasetConfig)
@@ -76,6 +89,7 @@ class RecordConfig:
     action_noise: float = 0.0
     # AR(1) coefficient of consecutive perturbations, in [0, 1): 0 jitters, 0.8 pushes off course for ~5 steps.
     action_noise_correlation: float = 0.0
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     # Add episodes to an existing dataset (an interrupted recording), same seeds and expert assignment.
     resume: bool = False
 
@@ -91,6 +105,8 @@ class RecordConfig:
             frames_after_success=self.frames_after_success,
             action_noise=self.action_noise,
             action_noise_correlation=self.action_noise_correlation,
+            dagger_policy_path=self.dagger.policy_path,
+            dagger_expert_fraction=self.dagger.expert_fraction,
             resume=self.resume,
             checkpoint_every=self.dataset.checkpoint_every,
             image_writer_threads=self.dataset.image_writer_threads,
