@@ -416,3 +416,21 @@ def test_relabelling_expert_plans_again_once_another_controller_leaves_its_push(
     np.testing.assert_allclose(action, np.clip(stale, 0, 512))  # open loop: the stale push target
     action, stale, mode = labels[True]
     assert mode == "approach" and np.linalg.norm(action - np.clip(stale, 0, 512)) > 1.0
+
+
+def test_the_experts_planning_sim_has_the_envs_physics():
+    from gym_pusht_constrained.expert import _PlanningSim
+
+    kw = dict(obs_type="environment_state_agent_pos", force_threshold=math.inf, n_regions=0, max_regions=0)
+    envs = [PushTConstrainedEnv(**kw), _PlanningSim(**kw)]
+    for env in envs:
+        env.reset(seed=0, options={"reset_to_state": [200.0, 300.0, 256.0, 256.0, 0.3]})
+    actions = [np.array([256.0 + 3 * k, 256.0 - 2 * k]) for k in range(25)]
+    for action in actions:
+        for env in envs:
+            env.step(action)
+        a, b = envs
+        assert tuple(a.agent.position) == tuple(b.agent.position)
+        assert tuple(a.block.position) == tuple(b.block.position) and a.block.angle == b.block.angle
+        assert a._last_force == b._last_force
+    assert a._last_force > 0 or a._n_contact_steps > 0  # the push reached the T

@@ -40,6 +40,17 @@ WALL_LO, WALL_HI = 22.0, 490.0  # agent centre limits (walls at 5 and 506, agent
 PUSH_TRACKING_TOLERANCE = 25.0  # px; see `relabel`
 
 
+class _PlanningSim(PushTConstrainedEnv):
+    """The expert's private simulator: the same physics, without the goal coverage (a polygon
+    intersection) and observation each step builds, which look-ahead never reads."""
+
+    def _get_coverage(self):
+        return 0.0
+
+    def get_obs(self):
+        return {}
+
+
 def _rot(theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s], [s, c]])
@@ -198,7 +209,7 @@ class PushTExpert:
         self.top_k = int(top_k)
         self.temperature = float(temperature)
         self.relabel = bool(relabel)
-        self.sim = PushTConstrainedEnv(obs_type="environment_state_agent_pos", force_threshold=math.inf,
+        self.sim = _PlanningSim(obs_type="environment_state_agent_pos", force_threshold=math.inf,
                                        n_regions=0, max_regions=0)
         self.sim.reset(seed=0)
         self.geom = _TGeometry(self.sim._block_shapes)
