@@ -53,7 +53,8 @@ outcome is the policy's, and the labels are the expert's either way. An env pack
 ``make_expert`` takes no ``relabel`` cannot be recorded this way.
 
 Per episode: one JSON line in ``<root>/meta/ragdiff_episodes.jsonl`` (`EPISODE_LOG`) with the dataset
-episode index, the env seed, the expert variant, the task, ``user_parameters()`` and the metrics.
+episode index, the env seed, the expert variant, the task, ``user_parameters()``, the metrics and,
+when executed actions are not the labels, ``execution`` (the noise, the DAgger policy and its beta).
 It is pushed to the Hub with the dataset; `load_episode_log` reads it back.
 
 Durability: the dataset is finalised (parquet files closed, metadata flushed) every
@@ -127,6 +128,17 @@ class RecordSettings:
     def executes_other_actions(self) -> bool:
         """Whether the env is stepped with actions other than the labels (noise or a DAgger policy)."""
         return self.action_noise > 0 or self.dagger_policy_path is not None
+
+    def execution(self) -> dict | None:
+        """How executed actions differ from the labels, as each episode's log records it (None: they don't)."""
+        if not self.executes_other_actions:
+            return None
+        execution = {"action_noise": float(self.action_noise),
+                     "action_noise_correlation": float(self.action_noise_correlation)}
+        if self.dagger_policy_path is not None:
+            execution |= {"dagger_policy_path": str(Path(self.dagger_policy_path).resolve()),
+                          "dagger_expert_fraction": float(self.dagger_expert_fraction)}
+        return execution
 
     def __post_init__(self):
         if not isinstance(self.episodes, int) or self.episodes <= 0:
@@ -503,6 +515,10 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
             raise ValueError(f"The dataset at {root} was recorded {recorded} executed actions other than the "
                              "labels (--action_noise, --dagger.policy_path); resume it the same way.")
         records = _trim_log(root, dataset.meta.total_episodes)
+        recorded_execution = records[-1].get("execution") if records else None
+        if recorded_execution is not None and recorded_execution != settings.execution():
+            raise ValueError(f"The dataset at {root} was recorded with {recorded_execution} (--action_noise*, "
+                             f"--dagger.*), not {settings.execution()}; resume it the same way.")
         saved = dataset.meta.total_episodes
         attempt = max((r["attempt"] for r in records), default=-1) + 1
     else:
@@ -588,6 +604,8 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                     "user": user,
                     "metrics": {k: info[k] for k in metric_keys if k in info},
                 }
+                if settings.execution() is not None:
+                    record["execution"] = settings.execution()
                 _append_log(root, _jsonable(record))
                 saved += 1
                 n_success += success

@@ -119,7 +119,8 @@ def test_dagger_executes_the_policys_rollout_and_labels_it_with_the_expert(tmp_p
     label, executed = dagger["action"], dagger["annotation.executed_action"]
     np.testing.assert_allclose(label[0], clean["action"][0])
     assert np.linalg.norm(label - executed, axis=1).mean() > 5.0
-    assert load_episode_log(tmp_path / "dagger")[0]["seed"] == 3
+    record = load_episode_log(tmp_path / "dagger")[0]
+    assert record["seed"] == 3 and record["execution"]["dagger_policy_path"] == str(DEMO_CHECKPOINT.resolve())
     # beta = 1: every step executes the expert's action, the label
     record_dataset(small_env(), RecordSettings(repo_id="local/beta1", root=tmp_path / "beta1", dagger_expert_fraction=1.0,
                                                dagger_policy_path=DEMO_CHECKPOINT, **base), progress=False)
@@ -128,6 +129,11 @@ def test_dagger_executes_the_policys_rollout_and_labels_it_with_the_expert(tmp_p
     # Resuming without the policy would mix two kinds of episodes: refused, and the saved episode stays.
     with pytest.raises(ValueError, match="dagger.policy_path"):
         record_dataset(small_env(), RecordSettings(repo_id="local/dagger", root=tmp_path / "dagger", resume=True,
+                                                   **(base | {"episodes": 2})), progress=False)
+    # ... and so would resuming it with another beta
+    with pytest.raises(ValueError, match="dagger_expert_fraction"):
+        record_dataset(small_env(), RecordSettings(repo_id="local/dagger", root=tmp_path / "dagger", resume=True,
+                                                   dagger_policy_path=DEMO_CHECKPOINT, dagger_expert_fraction=0.5,
                                                    **(base | {"episodes": 2})), progress=False)
     assert LeRobotDataset("local/dagger", root=tmp_path / "dagger").num_episodes == 1
 
@@ -181,7 +187,7 @@ def test_failure_mid_run_leaves_saved_episodes_readable_and_resume_completes(tmp
         calls["n"] += 1
         return Exploding(real_factory(env, careful, rng), explode=calls["n"] == 3)
 
-    monkeypatch.setattr(recording, "expert_factory", lambda cfg: factory)
+    monkeypatch.setattr(recording, "expert_factory", lambda cfg, relabel=False: factory)
     with pytest.raises(RuntimeError, match="simulated crash"):
         record_dataset(env_cfg, settings, progress=False)
     ds = LeRobotDataset("local/crash", root=root)
@@ -190,7 +196,7 @@ def test_failure_mid_run_leaves_saved_episodes_readable_and_resume_completes(tmp
     with pytest.raises(FileExistsError, match="resume"):
         record_dataset(env_cfg, settings, progress=False)
 
-    monkeypatch.setattr(recording, "expert_factory", lambda cfg: real_factory)
+    monkeypatch.setattr(recording, "expert_factory", lambda cfg, relabel=False: real_factory)
     settings.resume = True
     record_dataset(env_cfg, settings, progress=False)
     ds = LeRobotDataset("local/crash", root=root)
