@@ -1,0 +1,117 @@
+"""Draw DAgger episodes of constrained PushT: where the policy drove the agent, and what the expert
+labelled at the states it visited (``lerobot-ragdiff-record --dagger.policy_path=...``).
+
+    .venv/bin/python benchmarks/plot_dagger_labels.py --dataset_root=outputs/run_AH/dagger_6000 \
+        --repo_id=local/dagger_6000 --episodes 0 1 2 --output=docs/img/pusht_dagger_labels.png
+
+One panel per episode: the agent's path (coloured by time), every `--every`-th frame an arrow to the
+policy's executed target (grey) and to the expert's label (red), the T at the first and the last frame
+(from the eight keypoints of ``observation.environment_state``), and the goal pose. Prints, over the
+whole dataset, how far labels and executed targets lie from the agent and from each other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+from lerobot_ragdiff.recording import ANNOTATION_EXECUTED  # noqa: E402
+
+GOAL_POSE = (256.0, 256.0, np.pi / 4)  # gym_pusht's fixed goal
+
+
+def _t_outline(keypoints: np.ndarray) -> list[np.ndarray]:
+    """The T's two rectangles (keypoints 0-3 and 4-7, the vertex order of PushTEnv.get_keypoints)."""
+    return [keypoints[:4], keypoints[4:8]]
+
+
+def _goal_keypoints() -> np.ndarray:
+    """The T's keypoints at the goal pose: the env reset to it, read back from its observation."""
+    from gym_pusht_constrained.env import PushTConstrainedEnv
+
+    env = PushTConstrainedEnv(obs_type="environment_state_agent_pos", n_regions=0, max_regions=0)
+    obs, _ = env.reset(seed=0, options={"reset_to_state": [100.0, 100.0, *GOAL_POSE]})
+    return np.asarray(obs["environment_state"][:16]).reshape(8, 2)
+
+
+def load(repo_id: str, root: Path) -> tuple[LeRobotDataset, dict[str, np.ndarray]]:
+    ds = LeRobotDataset(repo_id, root=root)
+    if ANNOTATION_EXECUTED not in ds.features:
+        raise ValueError(f"{root} has no {ANNOTATION_EXECUTED!r}: not recorded with --dagger.policy_path "
+                         "(or --action_noise).")
+    table = ds.hf_dataset.with_format("numpy")
+    keys = ("episode_index", "observation.state", "observation.environment_state", "action", ANNOTATION_EXECUTED)
+    return ds, {k: np.asarray(table[k]) for k in keys}
+
+
+def summary(arrays: dict[str, np.ndarray]) -> str:
+    agent, label, executed = arrays["observation.state"], arrays["action"], arrays[ANNOTATION_EXECUTED]
+
+    def stat(d):
+        return f"median {np.median(d):.1f} px, 90th percentile {np.percentile(d, 90):.1f} px"
+
+    return (f"{len(agent)} frames: label - agent {stat(np.linalg.norm(label - agent, axis=1))}; "
+            f"executed - agent {stat(np.linalg.norm(executed - agent, axis=1))}; "
+            f"label - executed {stat(np.linalg.norm(label - executed, axis=1))}")
+
+
+def plot(arrays: dict[str, np.ndarray], episodes: list[int], every: int, output: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    goal = _goal_keypoints()
+    fig, axes = plt.subplots(1, len(episodes), figsize=(4.2 * len(episodes), 4.4), squeeze=False)
+    for ax, episode in zip(axes[0], episodes, strict=True):
+        rows = np.flatnonzero(arrays["episode_index"] == episode)
+        if rows.size == 0:
+            raise ValueError(f"Episode {episode} is not in the dataset.")
+        agent = arrays["observation.state"][rows]
+        label, executed = arrays["action"][rows], arrays[ANNOTATION_EXECUTED][rows]
+        env_state = arrays["observation.environment_state"][rows].reshape(len(rows), -1, 2)
+        for rect in _t_outline(goal):
+            ax.add_patch(Polygon(rect, closed=True, fill=True, color="tab:green", alpha=0.15))
+        for keypoints, style in ((env_state[0], ":"), (env_state[-1], "-")):
+            for rect in _t_outline(keypoints):
+                ax.add_patch(Polygon(rect, closed=True, fill=False, ls=style, color="k"))
+        ax.scatter(agent[:, 0], agent[:, 1], c=np.arange(len(rows)), cmap="viridis", s=4)
+        for i in range(0, len(rows), every):
+            for target, color in ((executed[i], "0.5"), (label[i], "tab:red")):
+                ax.annotate("", xy=target, xytext=agent[i],
+                            arrowprops=dict(arrowstyle="->", color=color, lw=0.8))
+        ax.set(xlim=(0, 512), ylim=(512, 0), aspect="equal", xticks=[], yticks=[],
+               title=f"episode {episode}: {len(rows)} frames")
+    fig.suptitle("DAgger: the policy's path (time: purple to yellow), its executed target (grey) and the "
+                 "expert's label (red);\nthe T at the first (dotted) and last frame, the goal in green",
+                 fontsize=9)
+    fig.tight_layout()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output, dpi=110)
+    print(f"wrote {output}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset_root", type=Path, required=True)
+    parser.add_argument("--repo_id", required=True)
+    parser.add_argument("--episodes", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--every", type=int, default=10, help="draw the arrows of every N-th frame")
+    parser.add_argument("--output", type=Path, default=Path("outputs/bench/pusht_dagger_labels.png"))
+    args = parser.parse_args()
+    if args.every <= 0:
+        parser.error(f"--every must be a positive integer, got {args.every}")
+    _, arrays = load(args.repo_id, args.dataset_root)
+    print(summary(arrays))
+    plot(arrays, args.episodes, args.every, args.output)
+
+
+if __name__ == "__main__":
+    main()
