@@ -40,14 +40,15 @@ def _goal_keypoints() -> np.ndarray:
     return np.asarray(obs["environment_state"][:16]).reshape(8, 2)
 
 
-def load(repo_id: str, root: Path) -> tuple[LeRobotDataset, dict[str, np.ndarray]]:
+def load(repo_id: str, root: Path) -> dict[str, np.ndarray]:
+    """The per-frame arrays the plot and the summary read."""
     ds = LeRobotDataset(repo_id, root=root)
     if ANNOTATION_EXECUTED not in ds.features:
         raise ValueError(f"{root} has no {ANNOTATION_EXECUTED!r}: not recorded with --dagger.policy_path "
                          "(or --action_noise).")
     table = ds.hf_dataset.with_format("numpy")
     keys = ("episode_index", "observation.state", "observation.environment_state", "action", ANNOTATION_EXECUTED)
-    return ds, {k: np.asarray(table[k]) for k in keys}
+    return {k: np.asarray(table[k]) for k in keys}
 
 
 def summary(arrays: dict[str, np.ndarray]) -> str:
@@ -108,7 +109,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.every <= 0:
         parser.error(f"--every must be a positive integer, got {args.every}")
-    _, arrays = load(args.repo_id, args.dataset_root)
+    arrays = load(args.repo_id, args.dataset_root)
     print(summary(arrays))
     plot(arrays, args.episodes, args.every, args.output)
 

@@ -489,6 +489,7 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
 
     root = Path(settings.root) if settings.root is not None else HF_LEROBOT_HOME / settings.repo_id
     dagger = settings.dagger_policy_path is not None
+    execution = settings.execution()  # once: it resolves the policy path
     make_expert = expert_factory(env_cfg, relabel=dagger)
     env = make_env(env_cfg)
     _, probe_info = env.reset(seed=settings.seed)
@@ -516,9 +517,9 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                              "labels (--action_noise, --dagger.policy_path); resume it the same way.")
         records = _trim_log(root, dataset.meta.total_episodes)
         recorded_execution = records[-1].get("execution") if records else None
-        if recorded_execution is not None and recorded_execution != settings.execution():
+        if recorded_execution is not None and recorded_execution != execution:
             raise ValueError(f"The dataset at {root} was recorded with {recorded_execution} (--action_noise*, "
-                             f"--dagger.*), not {settings.execution()}; resume it the same way.")
+                             f"--dagger.*), not {execution}; resume it the same way.")
         saved = dataset.meta.total_episodes
         attempt = max((r["attempt"] for r in records), default=-1) + 1
     else:
@@ -604,8 +605,8 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                     "user": user,
                     "metrics": {k: info[k] for k in metric_keys if k in info},
                 }
-                if settings.execution() is not None:
-                    record["execution"] = settings.execution()
+                if execution is not None:
+                    record["execution"] = execution
                 _append_log(root, _jsonable(record))
                 saved += 1
                 n_success += success
