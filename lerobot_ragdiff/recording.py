@@ -321,7 +321,7 @@ class PolicyExecutor:
 
     def __init__(self, runner, expert_fraction: float):
         self.runner, self.expert_fraction = runner, float(expert_fraction)
-        self.rng = np.random.default_rng(0)
+        self.rng: np.random.Generator | None = None  # the episode's, given by `reset`
 
     @classmethod
     def from_pretrained(cls, path, env_cfg, expert_fraction: float) -> "PolicyExecutor":

@@ -243,11 +243,10 @@ class PushTExpert:
             if np.linalg.norm(agent - self.pre_contact) < 5.0 or (self.steps_in_mode > 40 and not self.relabel):
                 self.mode = "push"
                 self.steps_in_mode = 1
-            elif self.steps_in_mode > 40:  # relabel: never push from short of the pre-contact point
-                self._plan(agent, block)
-                self.steps_in_mode = 1
-                action = self._approach_action(agent)
             else:
+                if self.steps_in_mode > 40:  # relabel: never push from short of the pre-contact point
+                    self._plan(agent, block)
+                    self.steps_in_mode = 1
                 action = self._approach_action(agent)
         if self.mode == "push":
             action = self.push_actions.pop(0)

@@ -1,8 +1,9 @@
 """The benchmark's build stages for one task: record demonstrations, train the base policy with the
-unchanged `lerobot-train`, fit g_phi further (FORCE_FIT_TASKS only), fit the step force model h_phi on
-the base's own rollouts (STEP_FIT_TASKS only), build PrefMem. Each stage runs the
-project's (or LeRobot's) CLI in a subprocess, logs to `<task dir>/logs/`, and leaves a `.done` marker,
-so a rerun skips finished stages and resumes an interrupted recording or training where it stopped.
+unchanged `lerobot-train`, train it further by DAgger (DAGGER_TASKS, when the budget says so), fit g_phi
+further (FORCE_FIT_TASKS only), fit the step force model h_phi on the base's own rollouts (STEP_FIT_TASKS
+only), build PrefMem. Each stage runs the project's (or LeRobot's) CLI in a subprocess, logs to
+`<task dir>/logs/`, and leaves a `.done` marker, so a rerun skips finished stages and resumes an
+interrupted recording or training where it stopped.
 """
 
 from __future__ import annotations
@@ -12,12 +13,15 @@ import os
 import shutil
 import subprocess
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 
-from .tasks import (DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED, STEP_FIT_TASKS,
-                    TASK_GUIDANCE, Budget, env_flags, make_env_config, policy_flags, task_slug)
+from ..recording import ANNOTATION_EXECUTED
+from .tasks import (DAGGER_RECORDERS, DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED,
+                    STEP_FIT_TASKS, TASK_GUIDANCE, Budget, dagger_seed, env_flags, make_env_config, policy_flags,
+                    task_slug)
 
 BIN = Path(sys.executable).parent
 # The recorder re-opens the dataset at each checkpoint, and LeRobot reloads every episode's metadata
@@ -37,14 +41,24 @@ def run_logged(args: list[str], log: Path, stage: str) -> None:
     """Run one stage's CLI, appending its output to `log`. One torch thread unless OMP_NUM_THREADS says
     otherwise: two threads train 12 % faster on an idle 2-core machine, and trained 8 times slower
     while a test run shared the cores (docs, run AE)."""
-    log.parent.mkdir(parents=True, exist_ok=True)
+    run_side_by_side([(args, log)], stage)
+
+
+def run_side_by_side(jobs: list[tuple[list[str], Path]], stage: str) -> None:
+    """Run several CLIs at once, each appending its output to its log, as `run_logged` runs one."""
     env = dict(os.environ, HF_HUB_OFFLINE=os.environ.get("HF_HUB_OFFLINE", "1"),
                OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
-    with log.open("a") as f:
-        f.write(f"\n$ {' '.join(args)}\n")
-        f.flush()
-        if subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, env=env).returncode != 0:
-            raise StageError(f"{stage} failed; see {log}")
+    with ExitStack() as logs:
+        running = []
+        for args, log in jobs:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            f = logs.enter_context(log.open("a"))
+            f.write(f"\n$ {' '.join(args)}\n")
+            f.flush()
+            running.append((subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, env=env), log))
+        failed = [str(log) for process, log in running if process.wait() != 0]
+    if failed:
+        raise StageError(f"{stage} failed; see {', '.join(failed)}")
 
 
 def population_constraint(task: str, n_users: int = 20) -> dict:
@@ -74,8 +88,8 @@ def population_constraint(task: str, n_users: int = 20) -> dict:
 
 
 class TaskPipeline:
-    """Record -> train -> (fit g_phi further) -> (fit h_phi on rollouts) -> build PrefMem for one task
-    under one budget, in `root/<task>/`."""
+    """Record -> train -> (DAgger) -> (fit g_phi further) -> (fit h_phi on rollouts) -> build PrefMem for
+    one task under one budget, in `root/<task>/`."""
 
     def __init__(self, task: str, budget: Budget, root: Path, dataset_root: Path | None = None,
                  checkpoint: Path | None = None, seed: int = 0):
@@ -100,6 +114,11 @@ class TaskPipeline:
         return self.given_checkpoint is None and self.task in STEP_FIT_TASKS and self.budget.step_fit_rollouts > 0
 
     @property
+    def dagger_iterations(self) -> int:
+        """DAgger iterations after training (a given checkpoint is used as it is)."""
+        return 0 if self.given_checkpoint is not None else self.budget.dagger_iterations_for(self.task)
+
+    @property
     def checkpoint(self) -> Path:
         """The checkpoint PrefMem and every cell use."""
         if self.given_checkpoint is not None:
@@ -110,7 +129,16 @@ class TaskPipeline:
 
     @property
     def _trained_checkpoint(self) -> Path:
-        return self.dir / (FITTED if self.fits_force else CHECKPOINT)
+        return self.dir / FITTED if self.fits_force else self._base_checkpoint
+
+    @property
+    def _base_checkpoint(self) -> Path:
+        """The base policy: the last DAgger iteration's, or the one trained on the demonstrations."""
+        return self._iteration_dir(self.dagger_iterations) / CHECKPOINT
+
+    def _iteration_dir(self, iteration: int) -> Path:
+        """DAgger iteration `iteration`'s folder (rollouts, labels, aggregate, training); 0: the task's."""
+        return self.dir / "dagger" / f"iteration_{iteration}" if iteration else self.dir
 
     @property
     def memory_root(self) -> Path:
@@ -122,7 +150,7 @@ class TaskPipeline:
     def run(self, progress=None) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         self._check_budget()
-        for stage in ("record", "train", "force_fit", "step_fit", "memory"):
+        for stage in ("record", "train", "dagger", "force_fit", "step_fit", "memory"):
             if progress is not None:
                 progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
             if not self._done(stage).exists():
@@ -151,14 +179,16 @@ class TaskPipeline:
             args.append("--resume=true")  # an interrupted recording: repair and continue it
         run_logged(args, self.logs / "record.log", f"recording {self.task}")
 
-    def train_args(self) -> list[str]:
+    def train_args(self, dataset_root: Path | None = None, output_dir: Path | None = None) -> list[str]:
+        """`lerobot-train`'s command for the base, on the demonstrations or (DAgger) on `dataset_root`."""
         b = self.budget
         steps = b.steps_for(self.task)
         constraint = json.dumps(population_constraint(self.task))
-        out = self.dir / "train"
+        dataset_root = dataset_root or self.dataset_root
+        out = output_dir or self.dir / "train"
         policy = [f"--policy.{k}={v}" for k, v in policy_flags(self.task).items()]
         policy += [f"--policy.guidance.{k}={json.dumps(v)}" for k, v in TASK_GUIDANCE.get(self.task, {}).items()]
-        return [str(BIN / "lerobot-train"), f"--dataset.repo_id={self.repo_id}", f"--dataset.root={self.dataset_root}",
+        return [str(BIN / "lerobot-train"), f"--dataset.repo_id={self.repo_id}", f"--dataset.root={dataset_root}",
                 "--policy.type=ragdiff", "--policy.device=cpu", "--policy.push_to_hub=false",
                 "--policy.pretrained_backbone_weights=null", *policy,
                 f"--policy.guidance.train_constraint={constraint}", f"--steps={steps}",
@@ -166,22 +196,88 @@ class TaskPipeline:
                 f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--trackio.enable=false", "--env_eval_freq=0",
                 f"--output_dir={out}"]
 
-    def _train(self) -> None:
+    def _train(self, iteration: int = 0) -> None:
+        """Train the base on the demonstrations, or DAgger iteration `iteration`'s on its aggregate."""
         if self.given_checkpoint is not None:
             return
-        out = self.dir / "train"
+        folder = self._iteration_dir(iteration)
+        out = folder / "train"
         last = out / CHECKPOINT.relative_to("train")
         if last.exists():  # an interrupted training: LeRobot resumes from its last checkpoint
             args = [str(BIN / "lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true"]
         else:
             shutil.rmtree(out, ignore_errors=True)  # a run killed before its first checkpoint
-            args = self.train_args()
-        run_logged(args, self.logs / "train.log", f"training {self.task}")
+            args = self.train_args(folder / "dataset" if iteration else None, out)
+        name = f"dagger_{iteration}_train" if iteration else "train"
+        run_logged(args, self.logs / f"{name}.log", f"training {self.task}" + (f" (DAgger {iteration})" if iteration else ""))
+
+    def _dagger(self) -> None:
+        """Each iteration: the previous base executes the budget's rollouts, the expert labels them, and
+        a base is trained from scratch on the demonstrations plus every iteration's labels so far.
+        PrefMem and the force fits keep to the demonstrations, whose executed actions are the labels."""
+        for iteration in range(1, self.dagger_iterations + 1):
+            folder = self._iteration_dir(iteration)
+            steps = {"relabel": self._relabel, "aggregate": self._aggregate, "train": self._train}
+            for step, run in steps.items():
+                marker = folder / f".{step}.done"
+                if not marker.exists():
+                    run(iteration)
+                    marker.write_text(f"{self.budget.name}\n")
+
+    def _relabel(self, iteration: int) -> None:
+        """Iteration `iteration`'s rollouts of the previous base, labelled by the expert, in
+        DAGGER_RECORDERS recorders side by side; a rerun resumes each."""
+        folder, b = self._iteration_dir(iteration), self.budget
+        policy = self._iteration_dir(iteration - 1) / CHECKPOINT
+        jobs = []
+        for recorder, episodes in enumerate(np.array_split(np.arange(b.dagger_rollouts), DAGGER_RECORDERS)):
+            if not len(episodes):
+                continue
+            root = folder / f"rollouts_{recorder}"
+            args = [str(BIN / "lerobot-ragdiff-record"), *env_flags(self.task), f"--episodes={len(episodes)}",
+                    "--careless_fraction=0.3", f"--seed={dagger_seed(iteration, recorder)}",
+                    f"--dataset.repo_id={self._rollouts_repo_id(iteration, recorder)}", f"--dataset.root={root}",
+                    f"--dataset.checkpoint_every={RECORD_CHECKPOINT_EVERY}", f"--dagger.policy_path={policy}"]
+            if b.episode_length is not None:
+                args.append(f"--env.episode_length={b.episode_length}")
+            if (root / "meta" / "info.json").exists():
+                args.append("--resume=true")
+            else:
+                shutil.rmtree(root, ignore_errors=True)  # killed before the recorder created it
+            jobs.append((args, self.logs / f"dagger_{iteration}_record_{recorder}.log"))
+        run_side_by_side(jobs, f"recording DAgger rollouts {iteration} of {self.task}")
+
+    @staticmethod
+    def _rollouts_repo_id(iteration: int, recorder: int) -> str:
+        return f"local/dagger_{iteration}_{recorder}"
+
+    def _aggregate(self, iteration: int) -> None:
+        """The demonstrations plus every iteration's labels so far (the executed actions dropped), merged by
+        LeRobot's `lerobot-edit-dataset`. Always from these sources: LeRobot 0.7.1 cannot merge a merged
+        dataset (its episodes' `meta/episodes/file_index` still name the sources' files)."""
+        folder = self._iteration_dir(iteration)
+        log = self.logs / f"dagger_{iteration}_aggregate.log"
+        edit = str(BIN / "lerobot-edit-dataset")
+        for rollouts in sorted(folder.glob("rollouts_*")):
+            recorder = int(rollouts.name.removeprefix("rollouts_"))
+            labels = folder / f"labels_{recorder}"
+            shutil.rmtree(labels, ignore_errors=True)  # an edit killed halfway
+            run_logged([edit, f"--repo_id={self._rollouts_repo_id(iteration, recorder)}", f"--root={rollouts}",
+                        f"--new_repo_id=local/{labels.name}", f"--new_root={labels}", "--operation.type=remove_feature",
+                        f"--operation.feature_names=[{ANNOTATION_EXECUTED}]"], log, f"dropping executed actions of {rollouts}")
+        sources = [(self.repo_id, self.dataset_root)]
+        for earlier in range(1, iteration + 1):
+            sources += [(f"local/{labels.name}", labels) for labels in sorted(self._iteration_dir(earlier).glob("labels_*"))]
+        shutil.rmtree(folder / "dataset", ignore_errors=True)
+        run_logged([edit, f"--new_repo_id={self.repo_id}", f"--new_root={folder / 'dataset'}", "--operation.type=merge",
+                    "--operation.repo_ids=[" + ",".join(repo for repo, _ in sources) + "]",
+                    "--operation.roots=[" + ",".join(str(root) for _, root in sources) + "]"],
+                   log, f"aggregating DAgger iteration {iteration} of {self.task}")
 
     def _force_fit(self) -> None:
         if not self.fits_force:
             return
-        args = [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self.dir / CHECKPOINT}",
+        args = [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self._base_checkpoint}",
                 f"--dataset.root={self.dataset_root}", f"--output_dir={self.dir / FITTED}",
                 f"--steps={self.budget.force_fit_steps}", f"--seed={self.seed}"]
         run_logged(args, self.logs / "force_fit.log", f"fitting g_phi for {self.task}")

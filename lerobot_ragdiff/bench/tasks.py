@@ -77,6 +77,22 @@ STEP_FIT_TASKS: dict[str, dict[str, float | str]] = {
     PUSHT: {"rollout_noise": 3.0, "rollout_force_cap": "demos"},
 }
 STEP_FIT_SEED = 8000
+# Tasks whose expert can label states another controller drives (`make_expert(relabel=True)`), so the
+# base can be trained further by DAgger (`Budget.dagger_*`, pipeline.py). The caregiving experts
+# build their plans at reset and cannot yet.
+DAGGER_TASKS = (PUSHT,)
+# DAgger's rollouts run in DAGGER_RECORDERS recorders side by side (one per core here); iteration k's
+# recorder w executes env seeds DAGGER_SEED + 100 (k - 1) + 500 w on (runs AH and AI: 6000, 6500 and
+# 6100, 6600), so each recorder has at most 100 rollouts and iterations stay below 6500 and 7000.
+DAGGER_SEED = 6000
+DAGGER_RECORDERS = 2
+DAGGER_MAX_ROLLOUTS = 100 * DAGGER_RECORDERS
+DAGGER_MAX_ITERATIONS = 5
+
+
+def dagger_seed(iteration: int, recorder: int) -> int:
+    """The first env seed of DAgger iteration `iteration`'s (1-based) recorder `recorder`."""
+    return DAGGER_SEED + 100 * (iteration - 1) + 500 * recorder
 
 
 def policy_flags(task: str) -> dict:
@@ -246,11 +262,30 @@ class Budget:
     step_fit_steps: int = 0
     task_demos: tuple[tuple[str, int], ...] = ()
     task_train_steps: tuple[tuple[str, int], ...] = ()
+    # DAgger for DAGGER_TASKS after training: `dagger_iterations` times, the base executes
+    # `dagger_rollouts` episodes (`dp`, beta 0), the expert labels every state it visits, and a new base
+    # is trained from scratch, with the same flags, on the demonstrations and every labelled rollout so
+    # far (docs, runs AH and AI). 0 iterations: none.
+    dagger_iterations: int = 0
+    dagger_rollouts: int = 0
     # DP's Q1 success each task's base should reach (the report checks it); None: not a target here.
     base_success: float | None = None
     # At most this many checkpoints per training (about 8 MB each for PushT): a long schedule saves
     # every multiple of `save_freq` that keeps within it, so a resume loses at most a twelfth of it.
     max_checkpoints: int = 12
+
+    def __post_init__(self):
+        if not 0 <= self.dagger_iterations <= DAGGER_MAX_ITERATIONS:
+            raise ValueError(f"Budget {self.name!r}: dagger_iterations must be in [0, {DAGGER_MAX_ITERATIONS}] "
+                             f"(the env seeds of later iterations would reach {DAGGER_SEED + 500}), "
+                             f"got {self.dagger_iterations}")
+        if not 0 <= self.dagger_rollouts <= DAGGER_MAX_ROLLOUTS or (self.dagger_iterations and not self.dagger_rollouts):
+            raise ValueError(f"Budget {self.name!r}: dagger_rollouts must be in [1, {DAGGER_MAX_ROLLOUTS}] with "
+                             f"dagger_iterations > 0 (each of the {DAGGER_RECORDERS} recorders has at most 100 env "
+                             f"seeds), got {self.dagger_rollouts}")
+
+    def dagger_iterations_for(self, task: str) -> int:
+        return self.dagger_iterations if task in DAGGER_TASKS else 0
 
     def demos_for(self, task: str) -> int:
         return dict(self.task_demos).get(task, self.demos)
@@ -270,7 +305,8 @@ BUDGETS = {
     # ~10 minutes for all six tasks on 2 CPU cores: checks the pipeline, not the policy.
     "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40,
-                    force_fit_steps=20, step_fit_rollouts=2, step_fit_steps=20),
+                    force_fit_steps=20, step_fit_rollouts=2, step_fit_steps=20, dagger_iterations=1,
+                    dagger_rollouts=2),
     # The docs' table. Training ran at 2-3 steps/s on 2 CPU cores with two loader workers under LeRobot
     # 0.6 (run H; its per-item loading dominated) and about 5.5 under 0.7 (run AD), so the whole suite
     # does not fit one working session. The docs' figures come from bases trained with these entries:
