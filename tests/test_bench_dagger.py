@@ -1,5 +1,6 @@
 """The benchmark's DAgger stage (PushT): the base's rollouts relabelled by the expert in recorders side by
-side, aggregated with LeRobot's `lerobot-edit-dataset`, and a new base trained on the aggregate, twice."""
+side, aggregated with LeRobot's `lerobot-edit-dataset`, and a new base trained on the aggregate (one
+iteration run for real; the commands of a second one)."""
 
 import dataclasses
 import json
@@ -21,43 +22,72 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     from lerobot_ragdiff.recording import ANNOTATION_EXECUTED, load_episode_log
 
     budget = dataclasses.replace(BUDGETS["smoke"], demos=2, train_steps=4, batch_size=4, save_freq=4,
-                                 episode_length=12, dagger_iterations=2, dagger_rollouts=3)
+                                 episode_length=12, dagger_iterations=1, dagger_rollouts=3)
     pipeline = TaskPipeline(PUSHT, budget, tmp_path)
     pipeline._record()
     base = pipeline.dir / CHECKPOINT  # the trained base DAgger starts from: here the embedded demo one
     shutil.copytree(Path(recording.__file__).parent / "demo_assets" / "checkpoint", base)
     pipeline._dagger()
     demos = LeRobotDataset(pipeline.repo_id, root=pipeline.dataset_root)
-    previous, previous_base = demos, base
-    for iteration in (1, 2):
-        folder = pipeline.dir / "dagger" / f"iteration_{iteration}"
-        rollouts = [LeRobotDataset(f"local/dagger_{iteration}_{r}", root=folder / f"rollouts_{r}") for r in (0, 1)]
-        assert [d.num_episodes for d in rollouts] == [2, 1]  # 3 rollouts in two recorders side by side
-        for r, first_seed in enumerate((6000 + 100 * (iteration - 1), 6500 + 100 * (iteration - 1))):
-            log = load_episode_log(folder / f"rollouts_{r}")
-            assert log[0]["seed"] == first_seed  # never the benchmark's or validation's seeds
-            assert log[0]["execution"]["dagger_policy_path"] == str(previous_base.resolve())  # the previous base ran
-        aggregate = LeRobotDataset(pipeline.repo_id, root=folder / "dataset")
-        assert aggregate.num_episodes == previous.num_episodes + 3
-        assert aggregate.num_frames == previous.num_frames + sum(d.num_frames for d in rollouts)
-        assert ANNOTATION_EXECUTED in rollouts[0].features and ANNOTATION_EXECUTED not in aggregate.features
-        labels = torch.stack([aggregate[i]["action"] for i in range(previous.num_frames, aggregate.num_frames)])
-        expected = torch.stack([d[i]["action"] for d in rollouts for i in range(d.num_frames)])
-        torch.testing.assert_close(labels, expected)  # the expert's labels, in the recorders' order
-        trained_on = json.loads((folder / CHECKPOINT / "train_config.json").read_text())["dataset"]["root"]
-        assert Path(trained_on) == folder / "dataset"
-        previous, previous_base = aggregate, folder / CHECKPOINT
-    assert pipeline._trained_checkpoint == previous_base  # h_phi, and so the cells, build on the last base
-    assert "--policy.path=" + str(previous_base) in pipeline.step_fit_args()
-    # A rerun recomputes nothing.
-    weights = sorted(pipeline.dir.glob("dagger/*/train/checkpoints/last/pretrained_model/model.safetensors"))
-    stamps = {p: p.stat().st_mtime_ns for p in weights}
+    folder = pipeline.dir / "dagger" / "iteration_1"
+    rollouts = [LeRobotDataset(f"local/dagger_1_{r}", root=folder / f"rollouts_{r}") for r in (0, 1)]
+    assert [d.num_episodes for d in rollouts] == [2, 1]  # 3 rollouts in two recorders side by side
+    for r, first_seed in enumerate((6000, 6500)):
+        log = load_episode_log(folder / f"rollouts_{r}")
+        assert log[0]["seed"] == first_seed  # never the benchmark's or validation's seeds
+        assert log[0]["execution"]["dagger_policy_path"] == str(base.resolve())  # the base ran
+    aggregate = LeRobotDataset(pipeline.repo_id, root=folder / "dataset")
+    assert aggregate.num_episodes == demos.num_episodes + 3
+    assert aggregate.num_frames == demos.num_frames + sum(d.num_frames for d in rollouts)
+    assert ANNOTATION_EXECUTED in rollouts[0].features and ANNOTATION_EXECUTED not in aggregate.features
+    labels = torch.stack([aggregate[i]["action"] for i in range(demos.num_frames, aggregate.num_frames)])
+    expected = torch.stack([d[i]["action"] for d in rollouts for i in range(d.num_frames)])
+    torch.testing.assert_close(labels, expected)  # the expert's labels, in the recorders' order
+    trained_on = json.loads((folder / CHECKPOINT / "train_config.json").read_text())["dataset"]["root"]
+    assert Path(trained_on) == folder / "dataset"
+    assert pipeline._trained_checkpoint == folder / CHECKPOINT  # h_phi, and so the cells, build on it
+    assert "--policy.path=" + str(folder / CHECKPOINT) in pipeline.step_fit_args()
+    # A rerun recomputes nothing; a step killed halfway runs again from scratch.
+    weights = folder / CHECKPOINT / "model.safetensors"
+    stamp = weights.stat().st_mtime_ns
     pipeline._dagger()
-    assert len(stamps) == 2 and {p: p.stat().st_mtime_ns for p in weights} == stamps
-    (folder / ".aggregate.done").unlink()  # killed while aggregating: aggregated again, from scratch
+    assert weights.stat().st_mtime_ns == stamp
+    (folder / ".aggregate.done").unlink()
     pipeline._dagger()
-    assert LeRobotDataset(pipeline.repo_id, root=folder / "dataset").num_frames == previous.num_frames
-    assert {p: p.stat().st_mtime_ns for p in weights} == stamps
+    assert LeRobotDataset(pipeline.repo_id, root=folder / "dataset").num_frames == aggregate.num_frames
+    assert weights.stat().st_mtime_ns == stamp
+
+
+def test_a_later_iteration_runs_the_last_base_and_merges_every_iterations_labels(tmp_path, monkeypatch):
+    from lerobot_ragdiff.bench import pipeline as stages
+
+    jobs = []
+
+    def run_side_by_side(commands, stage):  # what the stage would run, and the folders it would write
+        jobs.append([args for args, _ in commands])
+        for args, _ in commands:
+            for arg in args:
+                if arg.startswith(("--dataset.root=", "--new_root=", "--output_dir=")) and "dagger" in arg:
+                    Path(arg.split("=", 1)[1]).mkdir(parents=True, exist_ok=True)
+
+    monkeypatch.setattr(stages, "run_side_by_side", run_side_by_side)
+    budget = dataclasses.replace(BUDGETS["smoke"], episode_length=None, dagger_iterations=2, dagger_rollouts=160)
+    pipeline = stages.TaskPipeline(PUSHT, budget, tmp_path)
+    first, second = (pipeline.dir / "dagger" / f"iteration_{k}" for k in (1, 2))
+    for name in ("labels_0", "labels_1"):
+        (first / name).mkdir(parents=True)
+    for step in ("relabel", "aggregate", "train"):
+        (first / f".{step}.done").write_text("smoke\n")
+    pipeline._dagger()
+    recorders, *edits, (train,) = jobs
+    assert len(recorders) == 2 and len(edits) == 3  # two recorders at once; two label edits and a merge
+    assert all(f"--dagger.policy_path={first / stages.CHECKPOINT}" in c for c in recorders)  # the last base runs
+    assert [next(a for a in c if a.startswith("--seed=")) for c in recorders] == ["--seed=6100", "--seed=6600"]
+    assert all("--episodes=80" in c and not any(a.startswith("--env.episode_length") for a in c) for c in recorders)
+    roots = [pipeline.dataset_root, first / "labels_0", first / "labels_1", second / "labels_0", second / "labels_1"]
+    assert "--operation.roots=[" + ",".join(map(str, roots)) + "]" in edits[-1][0]  # never a merged dataset
+    assert f"--dataset.root={second / 'dataset'}" in train and f"--output_dir={second / 'train'}" in train
+    assert pipeline._trained_checkpoint == second / stages.CHECKPOINT
 
 
 def test_a_budgets_dagger_settings_are_checked():

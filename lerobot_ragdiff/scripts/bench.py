@@ -2,7 +2,8 @@
 
 For each task (constrained PushT and the five caregiving tasks): record expert demonstrations (or take
 a given dataset), train the base policy with the unchanged ``lerobot-train --policy.type=ragdiff`` (or
-take a given checkpoint; on ShelfCleaning then fit its force model further), build PrefMem, then
+take a given checkpoint, used as it is) and, where the budget says so, train PushT's further by DAgger,
+fit ShelfCleaning's force model further and PushT's and BedBathing's h_phi; build PrefMem, then
 evaluate every sampler mode on the same seeded episodes under the protocols Q1 (constant
 preferences), Q2 (changing preferences, memory kept across trials) and language guidance
 (DrinkFetching). Writes ``results.json``, ``table.md`` (laid out like Table II),
@@ -106,7 +107,8 @@ def run(cfg: BenchConfig) -> Path:
         pipelines = {t: TaskPipeline(t, budget, cfg.out, Path(cfg.dataset_root) if cfg.dataset_root else None,
                                      Path(cfg.checkpoint) if cfg.checkpoint else None, cfg.seed)
                      for t in cfg.task_list}
-        with tqdm(total=len(pipelines), desc="Record / train / fit g_phi / build PrefMem", unit="task") as bar:
+        stages = "Record / train / DAgger / fit g_phi and h_phi / build PrefMem"
+        with tqdm(total=len(pipelines), desc=stages, unit="task") as bar:
             for pipeline in pipelines.values():
                 pipeline.run(progress=bar)
                 bar.update(1)
