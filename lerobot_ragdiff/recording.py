@@ -472,6 +472,24 @@ def repair_dataset(root: str | Path) -> bool:
     return True
 
 
+def feature_differences(recorded: dict, wanted: dict) -> list[str]:
+    """How a dataset's features differ from those a recording would write, by name, dtype and shape
+    (LeRobot's own index features left out)."""
+    from lerobot.utils.constants import DEFAULT_FEATURES
+
+    differences = []
+    for key in sorted((set(recorded) | set(wanted)) - set(DEFAULT_FEATURES)):
+        if key not in recorded:
+            differences.append(f"{key} is not in the dataset")
+        elif key not in wanted:
+            differences.append(f"{key} is in the dataset, not in this recording")
+        else:
+            (dtype, shape), (now_dtype, now_shape) = ((f["dtype"], tuple(f["shape"])) for f in (recorded[key], wanted[key]))
+            if (dtype, shape) != (now_dtype, now_shape):
+                differences.append(f"{key} is {dtype} {shape} in the dataset, {now_dtype} {now_shape} here")
+    return differences
+
+
 class _Terminated(Exception):
     pass
 
@@ -508,13 +526,14 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
             raise FileNotFoundError(f"--resume=true but there is no dataset at {root}.")
         repair_dataset(root)
         dataset = open_resumed()
-        missing = set(features) - set(dataset.features)
-        if missing:
-            raise ValueError(f"The dataset at {root} lacks features {sorted(missing)}: not the same env config?")
         if (ANNOTATION_EXECUTED in dataset.features) != (ANNOTATION_EXECUTED in features):
             recorded = "with" if ANNOTATION_EXECUTED in dataset.features else "without"
             raise ValueError(f"The dataset at {root} was recorded {recorded} executed actions other than the "
                              "labels (--action_noise, --dagger.policy_path); resume it the same way.")
+        differences = feature_differences(dataset.features, features)
+        if differences:
+            raise ValueError(f"The dataset at {root} was recorded with other features ({'; '.join(differences)}): "
+                             "not the same env config? Resume it with the env flags it was recorded with.")
         records = _trim_log(root, dataset.meta.total_episodes)
         recorded_execution = records[-1].get("execution") if records else None
         if recorded_execution is not None and recorded_execution != execution:

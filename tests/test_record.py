@@ -162,6 +162,20 @@ def test_pixels_are_recorded_as_images(tmp_path):
     assert not (root / "videos").exists()
 
 
+def test_resuming_with_other_features_is_refused_and_keeps_the_episodes(tmp_path):
+    root = tmp_path / "ds"
+    settings = RecordSettings(repo_id="local/rec", root=root, episodes=1, seed=0, keep_failed=True)
+    record_dataset(small_env(episode_length=5), settings, progress=False)
+    settings.episodes, settings.resume = 2, True
+    with pytest.raises(ValueError, match=r"observation.environment_state is float32 \(16,\) in the dataset, "
+                                         r"float32 \(30,\) here"):  # the region slots appended to the state
+        record_dataset(small_env(episode_length=5, include_regions_in_state=True), settings, progress=False)
+    with pytest.raises(ValueError, match="observation.environment_state is in the dataset, not in this recording; "
+                                         "observation.image is not in the dataset"):
+        record_dataset(small_env(episode_length=5, obs_type="pixels_agent_pos"), settings, progress=False)
+    assert LeRobotDataset("local/rec", root=root).num_episodes == 1
+
+
 def test_failure_mid_run_leaves_saved_episodes_readable_and_resume_completes(tmp_path, monkeypatch):
     root = tmp_path / "crash"
     env_cfg = small_env(episode_length=15)
