@@ -526,14 +526,12 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
             raise FileNotFoundError(f"--resume=true but there is no dataset at {root}.")
         repair_dataset(root)
         dataset = open_resumed()
-        if (ANNOTATION_EXECUTED in dataset.features) != (ANNOTATION_EXECUTED in features):
-            recorded = "with" if ANNOTATION_EXECUTED in dataset.features else "without"
-            raise ValueError(f"The dataset at {root} was recorded {recorded} executed actions other than the "
-                             "labels (--action_noise, --dagger.policy_path); resume it the same way.")
         differences = feature_differences(dataset.features, features)
         if differences:
+            how = ("executed actions other than the labels (--action_noise, --dagger.policy_path)"
+                   if any(d.startswith(ANNOTATION_EXECUTED) for d in differences) else "the env flags")
             raise ValueError(f"The dataset at {root} was recorded with other features ({'; '.join(differences)}): "
-                             "not the same env config? Resume it with the env flags it was recorded with.")
+                             f"resume it with the {how} it was recorded with.")
         records = _trim_log(root, dataset.meta.total_episodes)
         recorded_execution = records[-1].get("execution") if records else None
         if recorded_execution is not None and recorded_execution != execution:

@@ -153,9 +153,13 @@ class TaskPipeline:
         for stage in ("record", "train", "dagger", "force_fit", "step_fit", "memory"):
             if progress is not None:
                 progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
-            if not self._done(stage).exists():
-                getattr(self, f"_{stage}")()
-                self._done(stage).write_text(f"{self.budget.name}\n")
+            self._once(self._done(stage), getattr(self, f"_{stage}"))
+
+    def _once(self, marker: Path, step, *args) -> None:
+        """Run `step(*args)` unless `marker` says it finished; the marker names the budget."""
+        if not marker.exists():
+            step(*args)
+            marker.write_text(f"{self.budget.name}\n")
 
     def _check_budget(self) -> None:
         """A finished stage of another budget (its marker names it) is not this budget's: refuse to
@@ -217,12 +221,8 @@ class TaskPipeline:
         PrefMem and the force fits keep to the demonstrations, whose executed actions are the labels."""
         for iteration in range(1, self.dagger_iterations + 1):
             folder = self._iteration_dir(iteration)
-            steps = {"relabel": self._relabel, "aggregate": self._aggregate, "train": self._train}
-            for step, run in steps.items():
-                marker = folder / f".{step}.done"
-                if not marker.exists():
-                    run(iteration)
-                    marker.write_text(f"{self.budget.name}\n")
+            for name, step in (("relabel", self._relabel), ("aggregate", self._aggregate), ("train", self._train)):
+                self._once(folder / f".{name}.done", step, iteration)
 
     def _relabel(self, iteration: int) -> None:
         """Iteration `iteration`'s rollouts of the previous base, labelled by the expert, in
