@@ -12,6 +12,9 @@ benchmark's seeds). `--protocol=language` (DrinkFetching) runs the language prot
 instead of Q1.
 `--protocol=q2` runs Q2's three trials for `--episodes` users on seeds 6000+ (the benchmark's Q2 users
 are 2000+) and prints the force-violation rate after the change in trial 1 and in trials 2-3.
+A block is refused, too, where it would replay scenes the checkpoint was trained on: the env seeds of
+the episodes of its training dataset (its `train_config.json`), from the dataset's episode log. A
+DAgger base's rollouts ran on seeds 6000+ (`tasks.DAGGER_SEED`), so give its Q2 another `--first_seed`.
 `--overrides` are policy config overrides applied on top of the task's EVAL_N_ACTION_STEPS and
 GUIDANCE_SCALES (pass `--defaults` to start from the checkpoint's own scales instead). Prints one line
 per mode; `--output=FILE.json` also writes each episode's scalar figures per mode (for paired
@@ -34,11 +37,24 @@ import numpy as np  # noqa: E402
 
 from lerobot_ragdiff.bench import protocols, tasks  # noqa: E402
 from lerobot_ragdiff.bench.pipeline import TaskPipeline  # noqa: E402
+from lerobot_ragdiff.recording import EPISODE_LOG, load_episode_log  # noqa: E402
 
 VALIDATION_SEED = 5000
 Q2_VALIDATION_SEED = 6000
 # The benchmark draws Q1 episodes from 1000, Q2 users from 2000 and language episodes from 3000.
 BENCHMARK_SEEDS = range(protocols.Q1_SEED, protocols.LANGUAGE_SEED + 1000)
+
+
+def trained_seeds(checkpoint: Path) -> tuple[set[int], Path] | None:
+    """The env seeds of the episodes `checkpoint` was trained on, and its dataset; None where its
+    `train_config.json` or the dataset's episode log cannot be found (a dataset merged by hand)."""
+    config = checkpoint / "train_config.json"
+    if not config.exists():
+        return None
+    root = json.loads(config.read_text()).get("dataset", {}).get("root")
+    if root is None or not (Path(root) / EPISODE_LOG).exists():  # a relative root is the training's cwd's
+        return None
+    return {record["seed"] for record in load_episode_log(root)}, Path(root)
 
 
 def main() -> None:
@@ -75,6 +91,14 @@ def main() -> None:
     pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run, checkpoint=args.checkpoint)
     if not (pipeline.checkpoint / "config.json").exists():
         raise SystemExit(f"No checkpoint for {task} at {pipeline.checkpoint} (no config.json there)")
+    trained = trained_seeds(pipeline.checkpoint)
+    if trained is None:
+        print(f"(no episode log for {pipeline.checkpoint}'s training dataset: cannot check that these episodes "
+              f"are not scenes it was trained on)", flush=True)
+    elif replayed := sorted(trained[0] & set(range(first, first + args.episodes))):
+        raise SystemExit(f"--first_seed={first} with {args.episodes} episodes replays {len(replayed)} scenes "
+                         f"{pipeline.checkpoint} was trained on (env seeds {replayed[0]}-{replayed[-1]} of "
+                         f"{trained[1]}); give another --first_seed")
     if args.defaults:  # the checkpoint's own values of the scales the task's GUIDANCE_SCALES sets
         saved = json.loads((pipeline.checkpoint / "config.json").read_text())["guidance"]
         overrides = {f"guidance.{name}": saved.get(name) for name in tasks.GUIDANCE_SCALES.get(task, {})} | overrides

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.factory import make_env_pre_post_processors
 from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import make_pre_post_processors
@@ -56,9 +57,11 @@ class PolicyRunner:
 
     @classmethod
     def from_pretrained(cls, path: str | Path, env_cfg, **config_overrides) -> "PolicyRunner":
-        policy = RagDiffPolicy.from_pretrained(path)
+        """The checkpoint at `path`, its config overridden (dotted names) before the policy is built, so an
+        override reaches what is built from the config (e.g. the sampler's `num_inference_steps`)."""
+        config = PreTrainedConfig.from_pretrained(path)
         for name, value in config_overrides.items():
-            target = policy.config
+            target = config
             *parents, leaf = name.split(".")
             for parent in parents:
                 target = getattr(target, parent, None)
@@ -66,8 +69,8 @@ class PolicyRunner:
                 raise ValueError(f"Unknown policy config override {name!r}")
             setattr(target, leaf, value)
         if config_overrides:
-            policy.config.__post_init__()  # an override gets the checks a config file gets
-        return cls(policy, env_cfg, path)
+            config.__post_init__()  # an override gets the checks a config file gets
+        return cls(RagDiffPolicy.from_pretrained(path, config=config), env_cfg, path)
 
     @torch.inference_mode()
     def act(self, obs: dict, task: str) -> np.ndarray:

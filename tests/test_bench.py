@@ -309,6 +309,31 @@ def test_a_pipeline_refuses_a_folder_built_with_another_budget(tmp_path):
     assert (smoke.dir / ".record.done").read_text() == "smoke\n"  # nothing of it is touched
 
 
+def test_a_pipeline_refuses_a_stage_built_with_other_settings_of_its_budget(tmp_path):
+    from lerobot_ragdiff.bench.pipeline import TaskPipeline
+
+    built = TaskPipeline("Serving-v0", BUDGETS["smoke"], tmp_path)
+    built.dir.mkdir(parents=True)
+    for stage in ("record", "train"):
+        built._once(built._done(stage), lambda: None, recipe=built.recipe(stage))
+    assert json.loads(built._done("train").read_text()) == {
+        "budget": "smoke", "steps": 40, "batch_size": 16, "policy_flags": json.loads(json.dumps(policy_flags("Serving-v0"))),
+        "guidance": {}}
+    built._check_budget()  # the same budget: every finished stage is its own
+    longer = TaskPipeline("Serving-v0", dataclasses.replace(BUDGETS["smoke"], train_steps=80), tmp_path)
+    with pytest.raises(ValueError, match=r"train stage was built with other settings .*steps 40 \(now 80\)"):
+        longer.run()
+    more_demos = TaskPipeline("Serving-v0", dataclasses.replace(BUDGETS["smoke"], demos=6), tmp_path)
+    with pytest.raises(ValueError, match=r"record stage .*demos 4 \(now 6\)"):
+        more_demos.run()
+    given = TaskPipeline("Serving-v0", BUDGETS["smoke"], tmp_path, checkpoint=tmp_path / "ckpt")
+    with pytest.raises(ValueError, match=r"train stage .*given None \(now '.*ckpt'\)"):
+        given.run()
+    assert json.loads(built._done("record").read_text())["demos"] == 4  # nothing of it is touched
+    built._done("train").write_text("smoke\n")  # a marker of before the recipes names only its budget
+    longer._check_budget()
+
+
 def test_caregiving_codec_decodes_the_choice():
     vec = np.zeros(15)
     vec[0], vec[14] = 1, 1
@@ -429,6 +454,18 @@ def test_policy_runner_checks_config_overrides():
     env_cfg = PushtConstrainedEnvConfig(obs_type="environment_state_agent_pos")
     runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, n_action_steps=4, **{"guidance.value_scale": 0.5})
     assert runner.policy.config.n_action_steps == 4 and runner.policy.config.guidance.value_scale == 0.5
+    # An override reaches what is built from the config: the sampler's denoising steps (it did not).
+    from lerobot_ragdiff.env_factory import make_env
+
+    env = make_env(env_cfg)
+    observation, _ = env.reset(seed=0)
+    for steps in (None, 3):
+        runner = PolicyRunner.from_pretrained(checkpoint, env_cfg, **({"num_inference_steps": steps} if steps else {}))
+        calls = []
+        runner.policy.model.denoiser.register_forward_hook(lambda *_: calls.append(1))
+        runner.act(observation, "push the T")
+        assert len(calls) == (steps or json.loads((checkpoint / "config.json").read_text())["num_inference_steps"])
+    env.close()
     with pytest.raises(ValueError, match="n_action_steps"):  # more than the chunk holds
         PolicyRunner.from_pretrained(checkpoint, env_cfg, n_action_steps=99)
     with pytest.raises(ValueError, match="value_scale"):
@@ -479,6 +516,31 @@ def test_validation_refuses_seeds_that_reach_the_benchmarks(flags, tmp_path, mon
                                      "--first_seed=4000", "--episodes=20"])
     with pytest.raises(SystemExit, match="No checkpoint"):  # a clear block gets past the check
         module.main()
+
+
+def test_validation_refuses_seeds_the_checkpoint_was_trained_on(tmp_path, monkeypatch, capsys):
+    """A DAgger base trained on rollouts from seeds 6000+ must not be validated on those scenes (Q2's
+    default block): the training dataset's episode log names them, and the block is refused."""
+    module = benchmark_script("bench_validation")
+    dataset, checkpoint = tmp_path / "dataset", tmp_path / "ckpt"
+    (dataset / "meta").mkdir(parents=True)
+    (dataset / "meta" / "ragdiff_episodes.jsonl").write_text(
+        "".join(json.dumps({"episode_index": i, "seed": seed}) + "\n" for i, seed in enumerate((0, 6000, 6001))))
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text("{}")
+    (checkpoint / "train_config.json").write_text(json.dumps({"dataset": {"root": str(dataset)}}))
+    argv = ["bench_validation.py", "--task=Serving", f"--run={tmp_path}", f"--checkpoint={checkpoint}", "--protocol=q2"]
+    monkeypatch.setattr("sys.argv", argv)
+    with pytest.raises(SystemExit, match=r"replays 2 scenes .* \(env seeds 6000-6001 of .*dataset\); give another"):
+        module.main()
+    monkeypatch.setattr("sys.argv", [*argv, "--first_seed=6002"])
+    with pytest.raises(SystemExit, match="has no Q2"):  # a clear block gets past the check
+        module.main()
+    (checkpoint / "train_config.json").unlink()
+    monkeypatch.setattr("sys.argv", argv)
+    with pytest.raises(SystemExit, match="has no Q2"):
+        module.main()
+    assert "cannot check that these episodes are not scenes it was trained on" in capsys.readouterr().out
 
 
 def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_dataset, tmp_path, monkeypatch, capsys):

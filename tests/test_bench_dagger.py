@@ -43,6 +43,11 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     labels = torch.stack([aggregate[i]["action"] for i in range(demos.num_frames, aggregate.num_frames)])
     expected = torch.stack([d[i]["action"] for d in rollouts for i in range(d.num_frames)])
     torch.testing.assert_close(labels, expected)  # the expert's labels, in the recorders' order
+    merged_log = load_episode_log(folder / "dataset")  # the sources' records, in the merge's order
+    assert [r["episode_index"] for r in merged_log] == list(range(aggregate.num_episodes))
+    assert [r["length"] for r in merged_log] == [int(n) for n in aggregate.meta.episodes["length"]]
+    assert [r["seed"] for r in merged_log[demos.num_episodes:]] == [6000, 6001, 6500]
+    assert "execution" not in merged_log[0] and all("execution" in r for r in merged_log[demos.num_episodes:])
     trained_on = json.loads((folder / CHECKPOINT / "train_config.json").read_text())["dataset"]["root"]
     assert Path(trained_on) == folder / "dataset"
     assert pipeline._trained_checkpoint == folder / CHECKPOINT  # h_phi, and so the cells, build on it

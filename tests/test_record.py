@@ -17,6 +17,9 @@ from lerobot_ragdiff.recording import RecordSettings, careless_slots, load_episo
 from conftest import VENV_BIN, run_cli
 
 
+DEMO_CHECKPOINT = Path(recording.__file__).parent / "demo_assets" / "checkpoint"
+
+
 def small_env(**kw):
     kw.setdefault("obs_type", "environment_state_agent_pos")
     kw.setdefault("episode_length", 40)
@@ -94,7 +97,45 @@ def test_action_noise_perturbs_what_is_executed_and_keeps_the_experts_labels(tmp
     assert LeRobotDataset("local/dart", root=tmp_path / "dart").num_episodes == 1
 
 
-DEMO_CHECKPOINT = Path(recording.__file__).parent / "demo_assets" / "checkpoint"
+def test_prefmem_of_careful_demonstrations_leaves_out_episodes_executed_otherwise(tmp_path):
+    """DART's and DAgger's episodes (in a merged dataset, by its episode log's `execution`) hold states
+    and forces of other motion than the careful expert's: `only_careful` leaves them out of PrefMem."""
+    from lerobot_ragdiff.memory.build import build_memory
+    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+
+    root = tmp_path / "ds"
+    record_dataset(small_env(episode_length=12), RecordSettings(repo_id="local/mix", root=root, episodes=2,
+                                                                careless_fraction=0.0, keep_failed=True), progress=False)
+    log = load_episode_log(root)
+    log[0]["execution"] = {"action_noise": 5.0, "action_noise_correlation": 0.8}
+    (root / recording.EPISODE_LOG).write_text("".join(json.dumps(r) + "\n" for r in log))
+    policy = RagDiffPolicy.from_pretrained(DEMO_CHECKPOINT).eval()
+    memory = build_memory(policy, root, "local/mix", tmp_path / "mem", stride=4, only_careful=True)
+    assert {e["episode_index"] for e in memory.entries} == {1}
+    log[1]["execution"] = log[0]["execution"]
+    (root / recording.EPISODE_LOG).write_text("".join(json.dumps(r) + "\n" for r in log))
+    with pytest.raises(ValueError, match="no episode .* the expert executed itself \\(2 ran other actions"):
+        build_memory(policy, root, "local/mix", tmp_path / "mem2", stride=4, only_careful=True)
+    assert not (tmp_path / "mem2").exists() or not any((tmp_path / "mem2").iterdir())
+
+
+def test_a_merged_datasets_log_is_written_only_from_complete_logs(tmp_path):
+    def dataset(name, episodes, logged):
+        (tmp_path / name / "meta").mkdir(parents=True)
+        (tmp_path / name / "meta" / "info.json").write_text(json.dumps({"total_episodes": episodes}))
+        (tmp_path / name / recording.EPISODE_LOG).write_text(
+            "".join(json.dumps({"episode_index": i, "seed": 10 * len(name) + i}) + "\n" for i in range(logged)))
+        return tmp_path / name
+
+    a, b, merged = dataset("a", 2, 2), dataset("bb", 1, 1), dataset("merged", 3, 0)
+    assert recording.write_merged_log([a, b], merged)
+    assert [(r["episode_index"], r["seed"], r["source"]) for r in load_episode_log(merged)] == [
+        (0, 10, str(a)), (1, 11, str(a)), (2, 20, str(b))]
+    short = dataset("short", 2, 1)  # a log behind its dataset: no log rather than a misnumbered one
+    (merged / recording.EPISODE_LOG).unlink()
+    assert not recording.write_merged_log([a, short], merged) and not (merged / recording.EPISODE_LOG).exists()
+    with pytest.raises(ValueError, match="holds 3 episodes, its sources' logs 2"):
+        recording.write_merged_log([a], merged)
 
 
 def test_dagger_executes_the_policys_rollout_and_labels_it_with_the_expert(tmp_path):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..recording import ANNOTATION_EXECUTED
+from ..recording import ANNOTATION_EXECUTED, EPISODE_LOG, write_merged_log
 from .tasks import (DAGGER_RECORDERS, DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED,
                     STEP_FIT_TASKS, TASK_GUIDANCE, Budget, dagger_seed, env_flags, make_env_config, policy_flags,
                     task_slug)
@@ -28,6 +28,7 @@ BIN = Path(sys.executable).parent
 # to do so: at one checkpoint per episode a 400-demonstration PushT recording spends most of its time
 # there (docs). A hard kill loses at most 24 episodes; resume re-records them with the same seeds.
 RECORD_CHECKPOINT_EVERY = 25
+STAGES = ("record", "train", "dagger", "force_fit", "step_fit", "memory")
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 FITTED = Path("force_fit") / "pretrained_model"
 STEP_FITTED = Path("step_fit") / "pretrained_model"
@@ -150,25 +151,61 @@ class TaskPipeline:
     def run(self, progress=None) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         self._check_budget()
-        for stage in ("record", "train", "dagger", "force_fit", "step_fit", "memory"):
+        for stage in STAGES:
             if progress is not None:
                 progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
-            self._once(self._done(stage), getattr(self, f"_{stage}"))
+            self._once(self._done(stage), getattr(self, f"_{stage}"), recipe=self.recipe(stage))
 
-    def _once(self, marker: Path, step, *args) -> None:
-        """Run `step(*args)` unless `marker` says it finished; the marker names the budget."""
+    def _once(self, marker: Path, step, *args, recipe: dict | None = None) -> None:
+        """Run `step(*args)` unless `marker` says it finished; the marker names the budget and the
+        stage's recipe (`recipe`), so a later budget that would build it otherwise is refused."""
         if not marker.exists():
             step(*args)
-            marker.write_text(f"{self.budget.name}\n")
+            marker.write_text(json.dumps({"budget": self.budget.name, **(recipe or {})}) + "\n")
+
+    def recipe(self, stage: str) -> dict:
+        """What of the budget (and of a given dataset or checkpoint) shapes `stage`'s result."""
+        b, task = self.budget, self.task
+        given = {"record": self.given_dataset, "train": self.given_checkpoint}
+        recipes = {
+            "record": {"demos": b.demos_for(task), "episode_length": b.episode_length},
+            "train": {"steps": b.steps_for(task), "batch_size": b.batch_size, "policy_flags": policy_flags(task),
+                      "guidance": TASK_GUIDANCE.get(task, {})},
+            "dagger": {"iterations": self.dagger_iterations, "rollouts": b.dagger_rollouts if self.dagger_iterations else 0},
+            "force_fit": {"steps": b.force_fit_steps if self.fits_force else 0},
+            "step_fit": ({"rollouts": b.step_fit_rollouts, "steps": b.step_fit_steps} if self.fits_step_force
+                         else {"rollouts": 0, "steps": 0}),
+            "memory": {},
+        }
+        if given.get(stage) is not None:  # nothing of the budget's was built: the given one is the result
+            return {"given": str(given[stage])}
+        return recipes[stage]
 
     def _check_budget(self) -> None:
-        """A finished stage of another budget (its marker names it) is not this budget's: refuse to
-        build on it rather than evaluate, say, a smoke checkpoint under the full budget."""
-        for marker in sorted(self.dir.glob(".*.done")):
-            made_with = marker.read_text().strip()
-            if made_with not in ("ok", self.budget.name):  # "ok": a marker written before they named one
-                raise ValueError(f"{self.dir} was built with the {made_with!r} budget ({marker.name}); give "
+        """A finished stage built otherwise than this budget would build it (another budget, or the same
+        budget's sizes since changed: its marker records them) is refused rather than built on: a smoke
+        checkpoint evaluated under the full budget, or a 24,000-step base under a 48,000-step budget."""
+        for stage in STAGES:
+            marker = self._done(stage)
+            if not marker.exists():
+                continue
+            text = marker.read_text().strip()
+            try:
+                made = json.loads(text)
+            except json.JSONDecodeError:  # a marker of before the recipes: the budget's name ("ok": none)
+                made = {"budget": text}
+            if not isinstance(made, dict):
+                made = {"budget": text}
+            name = made.pop("budget", None)
+            if name not in ("ok", self.budget.name):
+                raise ValueError(f"{self.dir} was built with the {name!r} budget ({marker.name}); give "
                                  f"another --output_dir, or delete that folder, to run the {self.budget.name!r} budget")
+            if made and made != (wanted := json.loads(json.dumps(self.recipe(stage)))):
+                changed = ", ".join(f"{key} {made.get(key)!r} (now {wanted.get(key)!r})"
+                                    for key in sorted(made.keys() | wanted.keys()) if made.get(key) != wanted.get(key))
+                raise ValueError(f"{self.dir}'s {stage} stage was built with other settings of the "
+                                 f"{self.budget.name!r} budget ({marker.name}): {changed}. Give another "
+                                 f"--output_dir, or delete that folder, to build it with these settings")
 
     def _record(self) -> None:
         if self.given_dataset is not None:
@@ -254,7 +291,8 @@ class TaskPipeline:
     def _aggregate(self, iteration: int) -> None:
         """The demonstrations plus every iteration's labels so far (the executed actions dropped), merged by
         LeRobot's `lerobot-edit-dataset`. Always from these sources: LeRobot 0.7.1 cannot merge a merged
-        dataset (its episodes' `meta/episodes/file_index` still name the sources' files)."""
+        dataset (its episodes' `meta/episodes/file_index` still name the sources' files). The aggregate's
+        episode log is its sources' (`write_merged_log`), so each episode's seed and execution stay known."""
         folder = self._iteration_dir(iteration)
         log = self.logs / f"dagger_{iteration}_aggregate.log"
         edit = str(BIN / "lerobot-edit-dataset")
@@ -265,6 +303,8 @@ class TaskPipeline:
             run_logged([edit, f"--repo_id={self._rollouts_repo_id(iteration, recorder)}", f"--root={rollouts}",
                         f"--new_repo_id=local/{labels.name}", f"--new_root={labels}", "--operation.type=remove_feature",
                         f"--operation.feature_names=[{ANNOTATION_EXECUTED}]"], log, f"dropping executed actions of {rollouts}")
+            if (rollouts / EPISODE_LOG).exists():  # the same episodes; LeRobot's edit drops our log
+                shutil.copy(rollouts / EPISODE_LOG, labels / EPISODE_LOG)
         sources = [(self.repo_id, self.dataset_root)]
         for earlier in range(1, iteration + 1):
             sources += [(f"local/{labels.name}", labels) for labels in sorted(self._iteration_dir(earlier).glob("labels_*"))]
@@ -273,6 +313,7 @@ class TaskPipeline:
                     "--operation.repo_ids=[" + ",".join(repo for repo, _ in sources) + "]",
                     "--operation.roots=[" + ",".join(str(root) for _, root in sources) + "]"],
                    log, f"aggregating DAgger iteration {iteration} of {self.task}")
+        write_merged_log([root for _, root in sources], folder / "dataset")
 
     def _force_fit(self) -> None:
         if not self.fits_force:

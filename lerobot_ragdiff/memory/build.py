@@ -12,6 +12,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from ..preference_codecs import decode_batch
 from ..preferences import Preference
+from ..recording import load_episode_log
 from .encoders import make_text_encoder, make_window_encoder
 from .store import PrefMem
 
@@ -44,7 +45,8 @@ def build_memory(policy, dataset_root: str | Path, repo_id: str, out: str | Path
 
     `preference_key`: the column holding each frame's preference vector (default: `annotation.preference`
     when the dataset has it, else `observation.preference`). `only_careful`: keep only the windows of
-    demonstrations that respected their user (`annotation.careful` = 1), so prompts show compliant motion.
+    demonstrations that respected their user (`annotation.careful` = 1) and that the expert executed
+    itself (not DART's or DAgger's episodes, by the episode log), so prompts show compliant motion.
     """
     cfg = policy.config
     ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes)
@@ -59,6 +61,13 @@ def build_memory(policy, dataset_root: str | Path, repo_id: str, out: str | Path
         if CAREFUL_KEY not in ds.features:
             raise ValueError(f"only_careful needs the `{CAREFUL_KEY}` column, which this dataset lacks")
         keep = _column(ds, CAREFUL_KEY).reshape(len(ds), -1)[anchors, 0] > 0.5
+        # Episodes the env ran with other actions than their labels (DART noise, a DAgger policy: the
+        # episode log's `execution`) show states and forces of that motion, not the careful expert's.
+        executed_otherwise = [r["episode_index"] for r in load_episode_log(dataset_root) if r.get("execution")]
+        keep &= ~np.isin(ep_index[anchors], executed_otherwise)
+        if not keep.any():
+            raise ValueError(f"only_careful: no episode of {dataset_root} is a careful demonstration the expert "
+                             f"executed itself ({len(executed_otherwise)} ran other actions than their labels)")
         anchors, obs_idx, act_idx = anchors[keep], obs_idx[keep], act_idx[keep]
     if preference_key is None:
         preference_key = next((k for k in PREFERENCE_KEYS if k in ds.features), None)
