@@ -15,7 +15,7 @@ are 2000+) and prints the force-violation rate after the change in trial 1 and i
 A block is refused, too, where it would replay scenes the checkpoint was trained on: the env seeds of
 the episodes of its training dataset (its `train_config.json`), from the dataset's episode log. A
 DAgger base's rollouts ran on seeds 6000+ (`tasks.DAGGER_SEED`), so give its Q2 another `--first_seed`.
-`--overrides` are policy config overrides applied on top of the task's EVAL_N_ACTION_STEPS and
+`--overrides` are policy config overrides applied on top of the task's EVAL_SAMPLING and
 GUIDANCE_SCALES (pass `--defaults` to start from the checkpoint's own scales instead). Prints one line
 per mode; `--output=FILE.json` also writes each episode's scalar figures per mode (for paired
 comparisons: every mode samples an episode from the same noise).

@@ -14,7 +14,7 @@ from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
 from lerobot_ragdiff.bench.report import (markdown_tables, paired_difference, plot_language, plot_q2, summarise,
                                           write_report)
-from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_N_ACTION_STEPS, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT,
+from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_SAMPLING, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT,
                                          TASK_GUIDANCE, TASK_POLICY_FLAGS, TASKS, eval_overrides, parse_modes,
                                          parse_tasks, policy_flags)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
@@ -159,15 +159,16 @@ def test_report_of_a_language_only_run_writes_only_its_own_plot(tmp_path):
 def test_validated_eval_overrides_are_valid_config_overrides():
     from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
 
-    assert set(GUIDANCE_SCALES) <= set(TASKS) and set(EVAL_N_ACTION_STEPS) <= set(TASKS)
+    assert set(GUIDANCE_SCALES) <= set(TASKS) and set(EVAL_SAMPLING) <= set(TASKS)
     for task in TASKS:
         scales = GUIDANCE_SCALES.get(task, {})
         GuidanceConfig(**scales).validate()  # every name is a GuidanceConfig field, every value valid
-        executed = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
+        sampling = EVAL_SAMPLING.get(task, {})
+        assert set(sampling) <= {"n_action_steps", "num_inference_steps"}
         settings = scales | TASK_GUIDANCE.get(task, {})
-        assert eval_overrides(task) == executed | {f"guidance.{k}": v for k, v in settings.items()}
-        # Each task's base (its policy flags, default horizon) accepts the executed-action count.
-        RagDiffConfig(**policy_flags(task), **executed, pretrained_backbone_weights=None)
+        assert eval_overrides(task) == sampling | {f"guidance.{k}": v for k, v in settings.items()}
+        # Each task's base (its policy flags, default horizon and schedule) accepts the sampling.
+        RagDiffConfig(**(policy_flags(task) | sampling), pretrained_backbone_weights=None)
     with pytest.raises(ValueError, match="n_action_steps"):
         RagDiffConfig(**POLICY_FLAGS, n_action_steps=16, pretrained_backbone_weights=None)
     for task, settings in TASK_GUIDANCE.items():
@@ -218,10 +219,16 @@ def test_only_the_force_fit_tasks_use_a_refitted_checkpoint(tmp_path):
     for task, flags in STEP_FIT_TASKS.items():  # the task's fit flags reach lerobot-ragdiff-fit-force
         args = TaskPipeline(task, BUDGETS["full"], tmp_path).step_fit_args()
         assert flags and all(f"--{k}={v}" in args for k, v in flags.items()), args
-    for task in (*FORCE_FIT_TASKS, *STEP_FIT_TASKS):
+    # A given checkpoint stands in for training and DAgger; the fits still run on it, into copies.
+    for task in TASKS:
         given = TaskPipeline(task, BUDGETS["full"], tmp_path, checkpoint=tmp_path / "ckpt")
-        assert not given.fits_force and not given.fits_step_force
-        assert given.checkpoint == tmp_path / "ckpt"  # a given checkpoint is used as it is
+        assert given.dagger_iterations == 0
+        assert given.fits_force == (task in FORCE_FIT_TASKS) and given.fits_step_force == (task in STEP_FIT_TASKS)
+        expected = STEP_FITTED if task in STEP_FIT_TASKS else FITTED if task in FORCE_FIT_TASKS else None
+        assert given.checkpoint == (given.dir / expected if expected else tmp_path / "ckpt")
+        if task in STEP_FIT_TASKS:
+            assert f"--policy.path={tmp_path / 'ckpt'}" in given.step_fit_args()
+            assert given.recipe("step_fit")["sampling"] == EVAL_SAMPLING.get(task, {})
 
 
 def test_drink_choice_targets_are_the_drinks_positions_and_choice_done_their_held_flags():

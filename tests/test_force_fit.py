@@ -292,3 +292,30 @@ def test_rollout_pairs_record_the_jittered_executed_action_and_the_force_after_i
     assert 0.002 < jitter.std() < 0.008  # N(0, 4 mm) on the commanded position
     np.testing.assert_allclose(still["action"], still[OBS_STATE][:, :3], atol=1e-6)
     assert np.isfinite(pairs[OBS_FORCE]).all() and (pairs[OBS_FORCE] >= 0).all()
+
+
+def test_rollouts_for_h_phi_are_sampled_as_the_benchmarks_cells_sample(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    import lerobot_ragdiff
+    from lerobot_ragdiff import force_fit as module
+    from lerobot_ragdiff.bench.tasks import PUSHT, eval_sampling
+
+    class Collected(Exception):
+        pass
+
+    seen = {}
+
+    def collect(runner, env, seeds, noise_std, seed=0, progress=True):
+        config = runner.policy.config
+        seen.update(sampler=config.sampler, n_action_steps=config.n_action_steps,
+                    num_inference_steps=config.num_inference_steps, seeds=list(seeds))
+        raise Collected  # the rollouts themselves are collect_step_pairs' test's
+
+    monkeypatch.setattr(module, "collect_step_pairs", collect)
+    demo = Path(lerobot_ragdiff.__file__).parent / "demo_assets" / "checkpoint"  # a PushT checkpoint
+    assert eval_sampling(PUSHT).get("num_inference_steps") not in (None, RagDiffPolicy.from_pretrained(demo).config.num_inference_steps)
+    with pytest.raises(Collected):
+        fit_force.main([f"--policy.path={demo}", "--rollouts=2", f"--env.task={PUSHT}",
+                        f"--output_dir={tmp_path / 'out'}", "--steps=1"])
+    assert seen == {"sampler": "dp", **eval_sampling(PUSHT), "seeds": [8000, 8001]}

@@ -20,8 +20,8 @@ import numpy as np
 
 from ..recording import ANNOTATION_EXECUTED, EPISODE_LOG, write_merged_log
 from .tasks import (DAGGER_RECORDERS, DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED,
-                    STEP_FIT_TASKS, TASK_GUIDANCE, Budget, dagger_seed, env_flags, make_env_config, policy_flags,
-                    task_slug)
+                    STEP_FIT_TASKS, TASK_GUIDANCE, Budget, dagger_seed, env_flags, eval_sampling, make_env_config,
+                    policy_flags, task_slug)
 
 BIN = Path(sys.executable).parent
 # The recorder re-opens the dataset at each checkpoint, and LeRobot reloads every episode's metadata
@@ -104,29 +104,28 @@ class TaskPipeline:
     def dataset_root(self) -> Path:
         return self.given_dataset or self.dir / "dataset"
 
+    # A given checkpoint stands in for training (and DAgger) only: the fits that follow training still
+    # run on it, into copies (the given folder is kept), so its cells read the force models the task's
+    # guidance settings name, as a trained base's do.
     @property
     def fits_force(self) -> bool:
-        """Whether g_phi is fitted further after training (a given checkpoint is used as it is)."""
-        return self.given_checkpoint is None and self.task in FORCE_FIT_TASKS and self.budget.force_fit_steps > 0
+        """Whether g_phi is fitted further after training."""
+        return self.task in FORCE_FIT_TASKS and self.budget.force_fit_steps > 0
 
     @property
     def fits_step_force(self) -> bool:
-        """Whether h_phi is fitted on the base's rollouts after training (as `fits_force`)."""
-        return self.given_checkpoint is None and self.task in STEP_FIT_TASKS and self.budget.step_fit_rollouts > 0
+        """Whether h_phi is fitted on the base's rollouts after training (and g_phi's fit)."""
+        return self.task in STEP_FIT_TASKS and self.budget.step_fit_rollouts > 0
 
     @property
     def dagger_iterations(self) -> int:
-        """DAgger iterations after training (a given checkpoint is used as it is)."""
+        """DAgger iterations after training (none for a given checkpoint, which stands in for them)."""
         return 0 if self.given_checkpoint is not None else self.budget.dagger_iterations_for(self.task)
 
     @property
     def checkpoint(self) -> Path:
         """The checkpoint PrefMem and every cell use."""
-        if self.given_checkpoint is not None:
-            return self.given_checkpoint
-        if self.fits_step_force:
-            return self.dir / STEP_FITTED
-        return self._trained_checkpoint
+        return self.dir / STEP_FITTED if self.fits_step_force else self._trained_checkpoint
 
     @property
     def _trained_checkpoint(self) -> Path:
@@ -134,7 +133,9 @@ class TaskPipeline:
 
     @property
     def _base_checkpoint(self) -> Path:
-        """The base policy: the last DAgger iteration's, or the one trained on the demonstrations."""
+        """The base policy: the given one, the last DAgger iteration's, or the one trained on the demonstrations."""
+        if self.given_checkpoint is not None:
+            return self.given_checkpoint
         return self._iteration_dir(self.dagger_iterations) / CHECKPOINT
 
     def _iteration_dir(self, iteration: int) -> Path:
@@ -173,8 +174,8 @@ class TaskPipeline:
                       "guidance": TASK_GUIDANCE.get(task, {})},
             "dagger": {"iterations": self.dagger_iterations, "rollouts": b.dagger_rollouts if self.dagger_iterations else 0},
             "force_fit": {"steps": b.force_fit_steps if self.fits_force else 0},
-            "step_fit": ({"rollouts": b.step_fit_rollouts, "steps": b.step_fit_steps} if self.fits_step_force
-                         else {"rollouts": 0, "steps": 0}),
+            "step_fit": ({"rollouts": b.step_fit_rollouts, "steps": b.step_fit_steps,
+                          "sampling": eval_sampling(task)} if self.fits_step_force else {"rollouts": 0, "steps": 0}),
             "memory": {},
         }
         if given.get(stage) is not None:  # nothing of the budget's was built: the given one is the result

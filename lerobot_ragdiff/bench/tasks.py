@@ -200,12 +200,21 @@ TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [
                                                        "choice_done": {"0": 6, "1": 7}}}
 
 
-# Actions executed per sampled chunk at evaluation, for every sampler mode (training never reads it).
-# LeRobot's diffusion default, 8 of the 16-step horizon, replans twice as often; on the validation seeds
-# DP's success rose with 15 (the most the horizon allows) on every caregiving task, e.g. BedBathing
-# 0.15 -> 0.62 and MedicineHandover 0.47 -> 0.65 (docs/benchmarks.md). A mode that reads the
-# preference channel still replans at once on a new statement. PushT keeps the default.
-EVAL_N_ACTION_STEPS: dict[str, int] = {task: 15 for task in CAREGIVING_TASKS}
+# How every sampler mode samples at evaluation (training never reads it): the actions executed per
+# sampled chunk and, where given, the DDIM steps per chunk. LeRobot's diffusion default, 8 of the
+# 16-step horizon, replans twice as often; on the validation seeds DP's success rose with 15 (the most
+# the horizon allows) on every caregiving task, e.g. BedBathing 0.15 -> 0.62 and MedicineHandover
+# 0.47 -> 0.65 (docs/benchmarks.md). A mode that reads the preference channel still replans at once on
+# a new statement. PushT's base instead gains from replanning more often and denoising longer: run AJ's
+# base covered 0.417 of the goal at the training default (10 steps, 8 actions) and 0.587 at 50 steps
+# and 4 actions on 200 validation episodes (run AH's: 0.321 and 0.411; docs, runs AJ and AK).
+EVAL_SAMPLING: dict[str, dict[str, int]] = {task: {"n_action_steps": 15} for task in CAREGIVING_TASKS} | {
+    PUSHT: {"num_inference_steps": 50, "n_action_steps": 4}}
+
+
+def eval_sampling(task: str) -> dict[str, int]:
+    """`task`'s EVAL_SAMPLING: policy config overrides (`n_action_steps`, `num_inference_steps`)."""
+    return dict(EVAL_SAMPLING.get(task, {}))
 
 
 # The guidance settings that read the step force model h_phi (STEP_FIT_TASKS' fitted checkpoints).
@@ -213,14 +222,13 @@ STEP_FORCE_SETTINGS = ("replan_on_predicted_force", "guard_each_step", "value_fo
 
 
 def eval_overrides(task: str, checkpoint: Path | None = None) -> dict[str, float | str | int]:
-    """PolicyRunner config overrides of `task` at evaluation: its executed actions per chunk, its
+    """PolicyRunner config overrides of `task` at evaluation: its sampling (EVAL_SAMPLING), its
     `--policy.guidance.*` scales and its TASK_GUIDANCE settings. Given a `checkpoint` without h_phi
     (one given to the benchmark, the embedded demo one), the settings that read h_phi are left out."""
-    steps = {"n_action_steps": EVAL_N_ACTION_STEPS[task]} if task in EVAL_N_ACTION_STEPS else {}
     guidance = GUIDANCE_SCALES.get(task, {}) | TASK_GUIDANCE.get(task, {})
     if checkpoint is not None and not has_step_force_model(checkpoint):
         guidance = {name: value for name, value in guidance.items() if name not in STEP_FORCE_SETTINGS}
-    return steps | {f"guidance.{name}": value for name, value in guidance.items()}
+    return eval_sampling(task) | {f"guidance.{name}": value for name, value in guidance.items()}
 
 
 def has_step_force_model(checkpoint: Path) -> bool:

@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _fit_on_rollouts(policy, args) -> dict:
-    from lerobot_ragdiff.bench.tasks import EVAL_N_ACTION_STEPS, make_env_config, parse_tasks
+    from lerobot_ragdiff.bench.tasks import eval_sampling, make_env_config, parse_tasks
     from lerobot_ragdiff.env_factory import make_env
     from lerobot_ragdiff.evaluation import PolicyRunner
     from lerobot_ragdiff.force_fit import collect_step_pairs, fit_step_force_head
@@ -98,20 +98,16 @@ def _fit_on_rollouts(policy, args) -> dict:
         raise ValueError(f"`--env.task` names one task to roll out in. Got {args.env_task!r}.")
     task = tasks[0]
     env_cfg = make_env_config(task)
-    # The base's own actions (`dp`), executed as the benchmark executes them: what the guard will project.
-    cfg = policy.config
-    saved = cfg.sampler, cfg.n_action_steps
-    cfg.sampler, cfg.n_action_steps = "dp", EVAL_N_ACTION_STEPS.get(task, cfg.n_action_steps)
-    policy.reset()
+    # The base's own actions (`dp`), sampled and executed as the benchmark's cells sample and execute
+    # them (EVAL_SAMPLING): what the guard will project. A copy of the checkpoint acts, so the fitted one
+    # keeps its own config.
+    runner = PolicyRunner.from_pretrained(args.policy_path, env_cfg, sampler="dp", **eval_sampling(task))
     env = make_env(env_cfg)
     try:
-        pairs = collect_step_pairs(PolicyRunner(policy, env_cfg, args.policy_path), env,
-                                   range(args.rollout_seed, args.rollout_seed + args.rollouts),
+        pairs = collect_step_pairs(runner, env, range(args.rollout_seed, args.rollout_seed + args.rollouts),
                                    args.rollout_noise, seed=args.seed)
     finally:
         env.close()
-        cfg.sampler, cfg.n_action_steps = saved
-        policy.reset()
     fit = fit_step_force_head(policy, pairs, args.steps, args.lr, args.batch_size, args.seed, force_cap=force_cap)
     return fit | {"force_cap": force_cap}
 
