@@ -22,7 +22,8 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     from lerobot_ragdiff.recording import ANNOTATION_EXECUTED, load_episode_log
 
     budget = dataclasses.replace(BUDGETS["smoke"], demos=2, train_steps=4, batch_size=4, save_freq=4,
-                                 episode_length=12, dagger_iterations=1, dagger_rollouts=3)
+                                 episode_length=12, dagger_iterations=1, dagger_rollouts=3,
+                                 task_restart_steps=((PUSHT, 3),))
     pipeline = TaskPipeline(PUSHT, budget, tmp_path)
     pipeline._record()
     base = pipeline.dir / CHECKPOINT  # the trained base DAgger starts from: here the embedded demo one
@@ -50,8 +51,14 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     assert "execution" not in merged_log[0] and all("execution" in r for r in merged_log[demos.num_episodes:])
     trained_on = json.loads((folder / CHECKPOINT / "train_config.json").read_text())["dataset"]["root"]
     assert Path(trained_on) == folder / "dataset"
-    assert pipeline._trained_checkpoint == folder / CHECKPOINT  # h_phi, and so the cells, build on it
-    assert "--policy.path=" + str(folder / CHECKPOINT) in pipeline.step_fit_args()
+    # The warm restart: the DAgger base trained further from its weights, on its aggregate.
+    pipeline._restart()
+    restarted = pipeline.dir / "restart" / CHECKPOINT
+    config = json.loads((restarted / "train_config.json").read_text())
+    assert Path(config["policy"]["pretrained_path"]) == folder / CHECKPOINT and config["steps"] == 3
+    assert Path(config["dataset"]["root"]) == folder / "dataset"
+    assert pipeline._trained_checkpoint == restarted  # h_phi, and so the cells, build on it
+    assert "--policy.path=" + str(restarted) in pipeline.step_fit_args()
     # A rerun recomputes nothing; a step killed halfway runs again from scratch.
     weights = folder / CHECKPOINT / "model.safetensors"
     stamp = weights.stat().st_mtime_ns
@@ -92,7 +99,7 @@ def test_a_later_iteration_runs_the_last_base_and_merges_every_iterations_labels
     roots = [pipeline.dataset_root, first / "labels_0", first / "labels_1", second / "labels_0", second / "labels_1"]
     assert "--operation.roots=[" + ",".join(map(str, roots)) + "]" in edits[-1][0]  # never a merged dataset
     assert f"--dataset.root={second / 'dataset'}" in train and f"--output_dir={second / 'train'}" in train
-    assert pipeline._trained_checkpoint == second / stages.CHECKPOINT
+    assert pipeline._last_trained == second / stages.CHECKPOINT  # the warm restart (if any) starts from it
 
 
 def test_a_budgets_dagger_settings_are_checked():
@@ -104,5 +111,10 @@ def test_a_budgets_dagger_settings_are_checked():
     from lerobot_ragdiff.bench.pipeline import TaskPipeline
 
     assert BUDGETS["smoke"].dagger_iterations_for("Serving-v0") == 0  # its expert cannot relabel
+    with pytest.raises(ValueError, match="task_restart_steps"):
+        dataclasses.replace(BUDGETS["smoke"], task_restart_steps=((PUSHT, 0),))
+    with pytest.raises(ValueError, match="task_restart_steps"):
+        dataclasses.replace(BUDGETS["smoke"], task_restart_steps=(("Nope", 10),))
     given = TaskPipeline(PUSHT, BUDGETS["smoke"], Path("unused"), checkpoint=Path("ckpt"))
-    assert given.dagger_iterations == 0 and given.checkpoint == Path("ckpt")
+    assert given.dagger_iterations == 0 and given.restart_steps == 0  # a given checkpoint stands in for both
+    assert given._trained_checkpoint == Path("ckpt")

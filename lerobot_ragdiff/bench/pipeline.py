@@ -28,7 +28,7 @@ BIN = Path(sys.executable).parent
 # to do so: at one checkpoint per episode a 400-demonstration PushT recording spends most of its time
 # there (docs). A hard kill loses at most 24 episodes; resume re-records them with the same seeds.
 RECORD_CHECKPOINT_EVERY = 25
-STAGES = ("record", "train", "dagger", "force_fit", "step_fit", "memory")
+STAGES = ("record", "train", "dagger", "restart", "force_fit", "step_fit", "memory")
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 FITTED = Path("force_fit") / "pretrained_model"
 STEP_FITTED = Path("step_fit") / "pretrained_model"
@@ -123,6 +123,11 @@ class TaskPipeline:
         return 0 if self.given_checkpoint is not None else self.budget.dagger_iterations_for(self.task)
 
     @property
+    def restart_steps(self) -> int:
+        """Steps of the warm restart after training and DAgger (none for a given checkpoint)."""
+        return 0 if self.given_checkpoint is not None else self.budget.restart_steps_for(self.task)
+
+    @property
     def checkpoint(self) -> Path:
         """The checkpoint PrefMem and every cell use."""
         return self.dir / STEP_FITTED if self.fits_step_force else self._trained_checkpoint
@@ -133,9 +138,15 @@ class TaskPipeline:
 
     @property
     def _base_checkpoint(self) -> Path:
-        """The base policy: the given one, the last DAgger iteration's, or the one trained on the demonstrations."""
+        """The base policy: the given one, the warm restart's, the last DAgger iteration's, or the one trained
+        on the demonstrations."""
         if self.given_checkpoint is not None:
             return self.given_checkpoint
+        return self.dir / "restart" / CHECKPOINT if self.restart_steps else self._last_trained
+
+    @property
+    def _last_trained(self) -> Path:
+        """The last base trained from scratch: the last DAgger iteration's, or the one on the demonstrations."""
         return self._iteration_dir(self.dagger_iterations) / CHECKPOINT
 
     def _iteration_dir(self, iteration: int) -> Path:
@@ -173,6 +184,7 @@ class TaskPipeline:
             "train": {"steps": b.steps_for(task), "batch_size": b.batch_size, "policy_flags": policy_flags(task),
                       "guidance": TASK_GUIDANCE.get(task, {})},
             "dagger": {"iterations": self.dagger_iterations, "rollouts": b.dagger_rollouts if self.dagger_iterations else 0},
+            "restart": {"steps": self.restart_steps},
             "force_fit": {"steps": b.force_fit_steps if self.fits_force else 0},
             "step_fit": ({"rollouts": b.step_fit_rollouts, "steps": b.step_fit_steps,
                           "sampling": eval_sampling(task)} if self.fits_step_force else {"rollouts": 0, "steps": 0}),
@@ -223,35 +235,52 @@ class TaskPipeline:
 
     def train_args(self, dataset_root: Path | None = None, output_dir: Path | None = None) -> list[str]:
         """`lerobot-train`'s command for the base, on the demonstrations or (DAgger) on `dataset_root`."""
-        b = self.budget
-        steps = b.steps_for(self.task)
+        steps = self.budget.steps_for(self.task)
         constraint = json.dumps(population_constraint(self.task))
-        dataset_root = dataset_root or self.dataset_root
-        out = output_dir or self.dir / "train"
         policy = [f"--policy.{k}={v}" for k, v in policy_flags(self.task).items()]
         policy += [f"--policy.guidance.{k}={json.dumps(v)}" for k, v in TASK_GUIDANCE.get(self.task, {}).items()]
-        return [str(BIN / "lerobot-train"), f"--dataset.repo_id={self.repo_id}", f"--dataset.root={dataset_root}",
-                "--policy.type=ragdiff", "--policy.device=cpu", "--policy.push_to_hub=false",
+        return [str(BIN / "lerobot-train"), "--policy.type=ragdiff", "--policy.device=cpu",
                 "--policy.pretrained_backbone_weights=null", *policy,
-                f"--policy.guidance.train_constraint={constraint}", f"--steps={steps}",
-                f"--batch_size={b.batch_size}", f"--save_freq={b.save_freq_for(self.task)}", "--log_freq=100",
-                f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--trackio.enable=false", "--env_eval_freq=0",
-                f"--output_dir={out}"]
+                f"--policy.guidance.train_constraint={constraint}",
+                *self._training_flags(dataset_root or self.dataset_root, steps, output_dir or self.dir / "train")]
+
+    def restart_args(self) -> list[str]:
+        """`lerobot-train`'s command for the warm restart: the last base trained on, from its weights and
+        config, on the data it was trained on."""
+        last = self.dagger_iterations
+        trained_on = self._iteration_dir(last) / "dataset" if last else self.dataset_root
+        return [str(BIN / "lerobot-train"), f"--policy.path={self._last_trained}",
+                *self._training_flags(trained_on, self.restart_steps, self.dir / "restart" / "train")]
+
+    def _training_flags(self, dataset_root: Path, steps: int, output_dir: Path) -> list[str]:
+        b = self.budget
+        return [f"--dataset.repo_id={self.repo_id}", f"--dataset.root={dataset_root}", "--policy.push_to_hub=false",
+                f"--steps={steps}", f"--batch_size={b.batch_size}", f"--save_freq={b.save_freq_for(self.task, steps)}",
+                "--log_freq=100", f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--trackio.enable=false",
+                "--env_eval_freq=0", f"--output_dir={output_dir}"]
 
     def _train(self, iteration: int = 0) -> None:
         """Train the base on the demonstrations, or DAgger iteration `iteration`'s on its aggregate."""
         if self.given_checkpoint is not None:
             return
         folder = self._iteration_dir(iteration)
-        out = folder / "train"
+        name = f"dagger_{iteration}_train" if iteration else "train"
+        args = self.train_args(folder / "dataset" if iteration else None, folder / "train")
+        self._run_training(args, folder / "train", name, f"training {self.task}" + (f" (DAgger {iteration})" if iteration else ""))
+
+    def _restart(self) -> None:
+        if self.restart_steps:
+            self._run_training(self.restart_args(), self.dir / "restart" / "train", "restart",
+                               f"training {self.task} further (warm restart)")
+
+    def _run_training(self, args: list[str], out: Path, name: str, label: str) -> None:
+        """Run `lerobot-train` with `args` into `out`, or resume it there from its last checkpoint."""
         last = out / CHECKPOINT.relative_to("train")
         if last.exists():  # an interrupted training: LeRobot resumes from its last checkpoint
             args = [str(BIN / "lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true"]
         else:
             shutil.rmtree(out, ignore_errors=True)  # a run killed before its first checkpoint
-            args = self.train_args(folder / "dataset" if iteration else None, out)
-        name = f"dagger_{iteration}_train" if iteration else "train"
-        run_logged(args, self.logs / f"{name}.log", f"training {self.task}" + (f" (DAgger {iteration})" if iteration else ""))
+        run_logged(args, self.logs / f"{name}.log", label)
 
     def _dagger(self) -> None:
         """Each iteration: the previous base executes the budget's rollouts, the expert labels them, and

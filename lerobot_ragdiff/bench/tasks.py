@@ -276,6 +276,11 @@ class Budget:
     # far (docs, runs AH and AI). 0 iterations: none.
     dagger_iterations: int = 0
     dagger_rollouts: int = 0
+    # A warm restart, per task, after training and DAgger: the base trained this many steps more from
+    # its own weights on the same data, with a fresh warm-up and cosine schedule (run AJ: PushT's DAgger
+    # base, 24,000 steps more, covered +0.096 +- 0.019 more of the goal on 200 validation episodes, still
+    # rising at the end). Not for a given checkpoint.
+    task_restart_steps: tuple[tuple[str, int], ...] = ()
     # DP's Q1 success each task's base should reach (the report checks it); None: not a target here.
     base_success: float | None = None
     # At most this many checkpoints per training (about 8 MB each for PushT): a long schedule saves
@@ -287,6 +292,11 @@ class Budget:
             raise ValueError(f"Budget {self.name!r}: dagger_iterations must be in [0, {DAGGER_MAX_ITERATIONS}] "
                              f"(the env seeds of later iterations would reach {DAGGER_SEED + 500}), "
                              f"got {self.dagger_iterations}")
+        bad = {task: steps for task, steps in self.task_restart_steps if task not in TASKS or not (
+            isinstance(steps, int) and steps > 0)}
+        if bad:
+            raise ValueError(f"Budget {self.name!r}: task_restart_steps must name benchmark tasks with a positive "
+                             f"number of steps, got {bad}")
         if not 0 <= self.dagger_rollouts <= DAGGER_MAX_ROLLOUTS or (self.dagger_iterations and not self.dagger_rollouts):
             raise ValueError(f"Budget {self.name!r}: dagger_rollouts must be in [1, {DAGGER_MAX_ROLLOUTS}] with "
                              f"dagger_iterations > 0 (each of the {DAGGER_RECORDERS} recorders has at most 100 env "
@@ -301,10 +311,13 @@ class Budget:
     def steps_for(self, task: str) -> int:
         return dict(self.task_train_steps).get(task, self.train_steps)
 
-    def save_freq_for(self, task: str) -> int:
-        """`lerobot-train`'s `--save_freq` for `task`: the smallest multiple of `save_freq` that saves at
-        most `max_checkpoints` times, and never more rarely than once, at the end."""
-        steps = self.steps_for(task)
+    def restart_steps_for(self, task: str) -> int:
+        return dict(self.task_restart_steps).get(task, 0)
+
+    def save_freq_for(self, task: str, steps: int | None = None) -> int:
+        """`lerobot-train`'s `--save_freq` for `task`'s training (or one of `steps`): the smallest multiple
+        of `save_freq` that saves at most `max_checkpoints` times, and never more rarely than once, at the end."""
+        steps = self.steps_for(task) if steps is None else steps
         per_checkpoint = math.ceil(steps / self.max_checkpoints)
         return min(steps, self.save_freq * math.ceil(per_checkpoint / self.save_freq))
 
@@ -314,13 +327,15 @@ BUDGETS = {
     "smoke": Budget("smoke", demos=4, train_steps=40, batch_size=16,
                     q1_episodes=2, q2_users=1, language_episodes=2, episode_length=40, save_freq=40,
                     force_fit_steps=20, step_fit_rollouts=2, step_fit_steps=20, dagger_iterations=1,
-                    dagger_rollouts=2),
+                    dagger_rollouts=2, task_restart_steps=((PUSHT, 20),)),
     # The docs' table. Training ran at 2-3 steps/s on 2 CPU cores with two loader workers under LeRobot
     # 0.6 (run H; its per-item loading dominated) and about 5.5 under 0.7 (run AD), so the whole suite
     # does not fit one working session. The docs' figures come from bases trained with these entries:
     # MedicineHandover's in run C, BedBathing's (4,000 steps, chosen on validation episodes) in run E,
     # ShelfCleaning's and Serving's in run H, DrinkFetching's (12,000 steps; 8,000 in runs I-AD) in
-    # run AE, PushT's (400 demonstrations, 24,000 steps; 100 and 8,000 in runs D-AC) in run AD.
+    # run AE, PushT's (400 demonstrations, 24,000 steps; 100 and 8,000 in runs D-AC) in run AD. From run AK
+    # PushT's base is that one's DAgger base (160 labelled rollouts, 24,000 steps from scratch on the
+    # aggregate, run AH) trained 24,000 steps more (run AJ): about 6 h of training here.
     # The weak bases (BedBathing, MedicineHandover, DrinkFetching: 1,400-2,400 frames from 60 demos)
     # get 200 demos. Q1 has 50 episodes (20 before run Z): at 20 a success rate's standard error is up
     # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
@@ -328,6 +343,7 @@ BUDGETS = {
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
                    force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
+                   dagger_iterations=1, dagger_rollouts=160, task_restart_steps=((PUSHT, 24_000),),
                    task_demos=((PUSHT, 400), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
                                ("DrinkFetching-v0", 200)),
                    task_train_steps=((PUSHT, 24_000), ("BedBathing-v0", 4000), ("ShelfCleaning-v0", 2000),

@@ -2,8 +2,8 @@
 
 For each task (constrained PushT and the five caregiving tasks): record expert demonstrations (or take
 a given dataset), train the base policy with the unchanged ``lerobot-train --policy.type=ragdiff`` (or
-take a given checkpoint) and, where the budget says so, train PushT's further by DAgger (not a given
-one); fit ShelfCleaning's force model further and PushT's and BedBathing's h_phi (a given checkpoint's
+take a given checkpoint) and, where the budget says so, train PushT's further by DAgger and a warm
+restart (not a given one); fit ShelfCleaning's force model further and PushT's and BedBathing's h_phi (a given checkpoint's
 too, into copies: the given folder is kept); build PrefMem, then
 evaluate every sampler mode on the same seeded episodes under the protocols Q1 (constant
 preferences), Q2 (changing preferences, memory kept across trials) and language guidance
