@@ -205,11 +205,12 @@ TASK_GUIDANCE: dict[str, dict] = {"DrinkFetching-v0": {"choice_targets": {"0": [
 # 16-step horizon, replans twice as often; on the validation seeds DP's success rose with 15 (the most
 # the horizon allows) on every caregiving task, e.g. BedBathing 0.15 -> 0.62 and MedicineHandover
 # 0.47 -> 0.65 (docs/benchmarks.md). A mode that reads the preference channel still replans at once on
-# a new statement. PushT's base instead gains from replanning more often and denoising longer: run AJ's
-# base covered 0.417 of the goal at the training default (10 steps, 8 actions) and 0.587 at 50 steps
-# and 4 actions on 200 validation episodes (run AH's: 0.321 and 0.411; docs, runs AJ and AK).
+# a new statement. PushT's base instead gains from replanning more often and denoising longer: on 200
+# validation episodes run AJ's base covered 0.417 of the goal at the training default (10 steps, 8
+# actions), 0.578 at 20 steps and 4 actions and 0.587 at 50 and 4 (-0.009 +- 0.013 paired: 20 kept,
+# at 2.5x less sampling; run AH's base: 0.321 at 10 and 8, 0.411 at 50 and 4; docs, runs AJ and AK).
 EVAL_SAMPLING: dict[str, dict[str, int]] = {task: {"n_action_steps": 15} for task in CAREGIVING_TASKS} | {
-    PUSHT: {"num_inference_steps": 50, "n_action_steps": 4}}
+    PUSHT: {"num_inference_steps": 20, "n_action_steps": 4}}
 
 
 def eval_sampling(task: str) -> dict[str, int]:
