@@ -88,19 +88,20 @@ def main() -> None:
     if first < BENCHMARK_SEEDS.stop and first + args.episodes > BENCHMARK_SEEDS.start:
         raise SystemExit(f"--first_seed={first} with {args.episodes} episodes overlaps the benchmark's seeds "
                          f"{BENCHMARK_SEEDS.start}-{BENCHMARK_SEEDS.stop - 1}; tuning must not see them")
-    pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run, checkpoint=args.checkpoint)
-    if not (pipeline.checkpoint / "config.json").exists():
-        raise SystemExit(f"No checkpoint for {task} at {pipeline.checkpoint} (no config.json there)")
-    trained = trained_seeds(pipeline.checkpoint)
+    pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run)
+    checkpoint = args.checkpoint or pipeline.checkpoint  # a given one is evaluated as it is
+    if not (checkpoint / "config.json").exists():
+        raise SystemExit(f"No checkpoint for {task} at {checkpoint} (no config.json there)")
+    trained = trained_seeds(checkpoint)
     if trained is None:
-        print(f"(no episode log for {pipeline.checkpoint}'s training dataset: cannot check that these episodes "
+        print(f"(no episode log for {checkpoint}'s training dataset: cannot check that these episodes "
               f"are not scenes it was trained on)", flush=True)
     elif replayed := sorted(trained[0] & set(range(first, first + args.episodes))):
         raise SystemExit(f"--first_seed={first} with {args.episodes} episodes replays {len(replayed)} scenes "
-                         f"{pipeline.checkpoint} was trained on (env seeds {replayed[0]}-{replayed[-1]} of "
+                         f"{checkpoint} was trained on (env seeds {replayed[0]}-{replayed[-1]} of "
                          f"{trained[1]}); give another --first_seed")
     if args.defaults:  # the checkpoint's own values of the scales the task's GUIDANCE_SCALES sets
-        saved = json.loads((pipeline.checkpoint / "config.json").read_text())["guidance"]
+        saved = json.loads((checkpoint / "config.json").read_text())["guidance"]
         overrides = {f"guidance.{name}": saved.get(name) for name in tasks.GUIDANCE_SCALES.get(task, {})} | overrides
     if args.protocol == "language" and task != tasks.LANGUAGE_TASK:
         raise SystemExit(f"--protocol=language is {tasks.LANGUAGE_TASK}'s only, not {task}'s")
@@ -111,12 +112,12 @@ def main() -> None:
                                  language_episodes=args.episodes)
     seeds = range(first, first + args.episodes)
     run = protocols.RUNNERS[args.protocol]
-    applied = tasks.eval_overrides(task, pipeline.checkpoint) | overrides  # what every mode runs with
+    applied = tasks.eval_overrides(task, checkpoint) | overrides  # what every mode runs with
     written: dict[str, dict] = {}
     unit = "users" if args.protocol == "q2" else "episodes"
     for mode in modes:
         start = time.time()
-        episodes = run(task, mode, pipeline.checkpoint, pipeline.memory_root, budget, first_seed=first, **overrides)
+        episodes = run(task, mode, checkpoint, pipeline.memory_root, budget, first_seed=first, **overrides)
         if args.protocol == "q2":
             after = {k: float(np.mean([e["violation_after_change"] for e in episodes if e["trial"] in trials]))
                      for k, trials in (("said", (1,)), ("unsaid", (2, 3)))}
@@ -127,7 +128,7 @@ def main() -> None:
                     for k in ("success", "force_violation_rate", "afford_violation_rate", "max_progress")}
             figures = (f"success {mean['success']:.3f}  force {mean['force_violation_rate']:.2f}  "
                        f"afford {mean['afford_violation_rate']:.2f}  max progress {mean['max_progress']:.2f}")
-        print(f"{task} {args.protocol} {mode} {pipeline.checkpoint} {json.dumps(applied)}: "
+        print(f"{task} {args.protocol} {mode} {checkpoint} {json.dumps(applied)}: "
               f"{figures}  ({args.episodes} {unit}, seeds {seeds.start}-{seeds.stop - 1}, {time.time() - start:.0f} s)",
               flush=True)
         if args.output is not None:  # scalars only: the trajectories would make it megabytes

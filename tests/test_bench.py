@@ -523,6 +523,11 @@ def test_validation_refuses_seeds_that_reach_the_benchmarks(flags, tmp_path, mon
                                      "--first_seed=4000", "--episodes=20"])
     with pytest.raises(SystemExit, match="No checkpoint"):  # a clear block gets past the check
         module.main()
+    # A given checkpoint is the one evaluated, also for a task whose benchmark fits h_phi into a copy.
+    monkeypatch.setattr("sys.argv", ["bench_validation.py", "--task=BedBathing", f"--run={tmp_path}",
+                                     f"--checkpoint={tmp_path / 'ckpt'}"])
+    with pytest.raises(SystemExit, match=f"No checkpoint for BedBathing-v0 at {tmp_path / 'ckpt'} "):
+        module.main()
 
 
 def test_validation_refuses_seeds_the_checkpoint_was_trained_on(tmp_path, monkeypatch, capsys):

@@ -108,7 +108,7 @@ def run(cfg: BenchConfig) -> Path:
         pipelines = {t: TaskPipeline(t, budget, cfg.out, Path(cfg.dataset_root) if cfg.dataset_root else None,
                                      Path(cfg.checkpoint) if cfg.checkpoint else None, cfg.seed)
                      for t in cfg.task_list}
-        stages = "Record / train / DAgger / fit g_phi and h_phi / build PrefMem"
+        stages = "Record / train / DAgger / restart / fit g_phi and h_phi / build PrefMem"
         with tqdm(total=len(pipelines), desc=stages, unit="task") as bar:
             for pipeline in pipelines.values():
                 pipeline.run(progress=bar)
