@@ -58,7 +58,11 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     assert Path(config["policy"]["pretrained_path"]) == folder / CHECKPOINT and config["steps"] == 3
     assert Path(config["dataset"]["root"]) == folder / "dataset"
     assert pipeline._trained_checkpoint == restarted  # h_phi, and so the cells, build on it
-    assert "--policy.path=" + str(restarted) in pipeline.step_fit_args()
+    args = pipeline.step_fit_args()
+    assert "--policy.path=" + str(restarted) in args
+    # h_phi's forces are capped at the demonstrations' highest, not at the aggregate's (rollouts' spikes)
+    force_max = float(demos.meta.stats["observation.force"]["max"].max())
+    assert f"--rollout_force_cap={force_max}" in args and pipeline.demonstrations_force_max() == force_max
     # A rerun recomputes nothing; a step killed halfway runs again from scratch.
     weights = folder / CHECKPOINT / "model.safetensors"
     stamp = weights.stat().st_mtime_ns

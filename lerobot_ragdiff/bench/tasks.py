@@ -68,7 +68,8 @@ FORCE_FIT_TASKS = ("ShelfCleaning-v0",)
 # predicted the policy's executed actions with R 0.05 in contact; on 80 rollouts, 0.74 (docs, run T).
 # Each entry holds the task's `lerobot-ragdiff-fit-force` flags: `rollout_noise`, the std of the jitter
 # on the rollouts' executed positions in action units (metres of the caregiving TCP, pixels of the
-# PushT agent), and `rollout_force_cap`. PushT's rollouts hit force spikes far above anything the
+# PushT agent), and `rollout_force_cap` ("demos": the demonstrations' highest force, TaskPipeline.
+# demonstrations_force_max). PushT's rollouts hit force spikes far above anything the
 # demonstrations hold (8.6 % of the steps above their maximum, 20,883, up to 4.4 million, where users'
 # limits are 4,000-9,000): fitted on them h_phi's error (normalised force) fell only from 569 to 198,
 # with the forces capped at the demonstrations' maximum from 0.85 to 0.14 (docs).

@@ -13,6 +13,8 @@ units (metres for the caregiving TCP); h_phi is fitted on the steps (for
 `--policy.guidance.replan_on_predicted_force` and `guard_each_step`). Keep those seeds apart from the
 episodes you evaluate on. `--rollout_force_cap` fits the forces capped at a value (`demos`: the
 highest force of the checkpoint's dataset statistics), where rollouts spike far above any user's limit.
+A DAgger base's statistics hold its rollouts' spikes too: give it the demonstrations' highest force as
+a number (the benchmark does).
 
 Only the force head changes, or h_phi is added (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
 --policy.path=OUT` and PrefMem use OUT as they used CKPT. `benchmarks/bench_force_model.py` compares
