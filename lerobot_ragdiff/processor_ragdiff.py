@@ -9,6 +9,8 @@ from typing import Any
 import torch
 
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
+from lerobot.processor.factory import load_pretrained_policy_processors
+from lerobot.processor.normalize_processor import NormalizerProcessorStep, hotswap_stats
 
 from .configuration_ragdiff import RagDiffConfig
 
@@ -25,3 +27,34 @@ def make_ragdiff_pre_post_processors(
     if dataset_stats is not None:
         dataset_stats = {k: v for k, v in dataset_stats.items() if k not in RAW_KEYS}
     return make_default_pre_post_processors(config, dataset_stats)
+
+
+def make_ragdiff_pre_post_processors_from_pretrained(
+    config: RagDiffConfig,
+    pretrained_path,
+    *,
+    revision: str | None = None,
+    dataset_stats=None,
+    dataset_meta=None,
+    preprocessor_overrides: dict[str, Any] | None = None,
+    postprocessor_overrides: dict[str, Any] | None = None,
+    preprocessor_config_filename: str = "policy_preprocessor.json",
+    postprocessor_config_filename: str = "policy_postprocessor.json",
+):
+    """A checkpoint's saved processors (LeRobot's hook for loading them), `observation.preference` left
+    un-normalised as in a new one. `lerobot-train --policy.path` (fine-tuning) hands the normaliser the
+    dataset's statistics of every key, and a checkpoint fine-tuned before this hook existed saved them:
+    its preference vectors were normalised and no statement decoded (run AK)."""
+    if preprocessor_overrides and "stats" in preprocessor_overrides.get("normalizer_processor", {}):
+        normalizer = dict(preprocessor_overrides["normalizer_processor"])
+        normalizer["stats"] = {k: v for k, v in (normalizer["stats"] or {}).items() if k not in RAW_KEYS}
+        preprocessor_overrides = dict(preprocessor_overrides, normalizer_processor=normalizer)
+    pre, post = load_pretrained_policy_processors(
+        pretrained_path, revision=revision, preprocessor_overrides=preprocessor_overrides,
+        postprocessor_overrides=postprocessor_overrides, preprocessor_config_filename=preprocessor_config_filename,
+        postprocessor_config_filename=postprocessor_config_filename, trust_remote_code=config.trust_remote_code)
+    for step in pre.steps:
+        if isinstance(step, NormalizerProcessorStep) and any(k in (step.stats or {}) for k in RAW_KEYS):
+            pre = hotswap_stats(pre, {k: v for k, v in step.stats.items() if k not in RAW_KEYS})
+            break
+    return pre, post
