@@ -58,6 +58,12 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     assert Path(config["policy"]["pretrained_path"]) == folder / CHECKPOINT and config["steps"] == 3
     assert Path(config["dataset"]["root"]) == folder / "dataset"
     assert pipeline._trained_checkpoint == restarted  # h_phi, and so the cells, build on it
+    # Fine-tuned, it still reads the user's statements raw: no statistics of the preference channel.
+    from safetensors.torch import load_file
+
+    (normaliser,) = restarted.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")
+    assert not [k for k in load_file(normaliser) if k.startswith("observation.preference.")]
+    assert [k for k in load_file(normaliser) if k.startswith("observation.state.")]
     args = pipeline.step_fit_args()
     assert "--policy.path=" + str(restarted) in args
     # h_phi's forces are capped at the demonstrations' highest, not at the aggregate's (rollouts' spikes)
