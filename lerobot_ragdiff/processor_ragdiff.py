@@ -25,8 +25,12 @@ def make_ragdiff_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     if dataset_stats is not None:
-        dataset_stats = {k: v for k, v in dataset_stats.items() if k not in RAW_KEYS}
+        dataset_stats = _without_raw_keys(dataset_stats)
     return make_default_pre_post_processors(config, dataset_stats)
+
+
+def _without_raw_keys(stats: dict) -> dict:
+    return {k: v for k, v in stats.items() if k not in RAW_KEYS}
 
 
 def make_ragdiff_pre_post_processors_from_pretrained(
@@ -47,7 +51,7 @@ def make_ragdiff_pre_post_processors_from_pretrained(
     its preference vectors were normalised and no statement decoded (run AK)."""
     if preprocessor_overrides and "stats" in preprocessor_overrides.get("normalizer_processor", {}):
         normalizer = dict(preprocessor_overrides["normalizer_processor"])
-        normalizer["stats"] = {k: v for k, v in (normalizer["stats"] or {}).items() if k not in RAW_KEYS}
+        normalizer["stats"] = _without_raw_keys(normalizer["stats"] or {})
         preprocessor_overrides = dict(preprocessor_overrides, normalizer_processor=normalizer)
     pre, post = load_pretrained_policy_processors(
         pretrained_path, revision=revision, preprocessor_overrides=preprocessor_overrides,
@@ -55,6 +59,6 @@ def make_ragdiff_pre_post_processors_from_pretrained(
         postprocessor_config_filename=postprocessor_config_filename, trust_remote_code=config.trust_remote_code)
     for step in pre.steps:
         if isinstance(step, NormalizerProcessorStep) and any(k in (step.stats or {}) for k in RAW_KEYS):
-            pre = hotswap_stats(pre, {k: v for k, v in step.stats.items() if k not in RAW_KEYS})
+            pre = hotswap_stats(pre, _without_raw_keys(step.stats))
             break
     return pre, post

@@ -248,10 +248,13 @@ class TaskPipeline:
     def restart_args(self) -> list[str]:
         """`lerobot-train`'s command for the warm restart: the last base trained on, from its weights and
         config, on the data it was trained on."""
-        last = self.dagger_iterations
-        trained_on = self._iteration_dir(last) / "dataset" if last else self.dataset_root
         return [str(BIN / "lerobot-train"), f"--policy.path={self._last_trained}",
-                *self._training_flags(trained_on, self.restart_steps, self.dir / "restart" / "train")]
+                *self._training_flags(self._training_data(self.dagger_iterations), self.restart_steps,
+                                      self.dir / "restart" / "train")]
+
+    def _training_data(self, iteration: int) -> Path:
+        """What iteration `iteration`'s base trains on: the demonstrations (0) or DAgger's aggregate."""
+        return self._iteration_dir(iteration) / "dataset" if iteration else self.dataset_root
 
     def _training_flags(self, dataset_root: Path, steps: int, output_dir: Path) -> list[str]:
         b = self.budget
@@ -266,7 +269,7 @@ class TaskPipeline:
             return
         folder = self._iteration_dir(iteration)
         name = f"dagger_{iteration}_train" if iteration else "train"
-        args = self.train_args(folder / "dataset" if iteration else None, folder / "train")
+        args = self.train_args(self._training_data(iteration), folder / "train")
         self._run_training(args, folder / "train", name, f"training {self.task}" + (f" (DAgger {iteration})" if iteration else ""))
 
     def _restart(self) -> None:
