@@ -6,6 +6,7 @@ policy. The U-Net knobs of the parent (`down_dims`, `kernel_size`, `n_groups`,
 `use_film_scale_modulation`) are unused: the denoiser here is a cross-attention transformer.
 """
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -309,6 +310,12 @@ class RagDiffConfig(DiffusionConfig):
             demonstrations it learns the expert's force regulation, and on BedBathing it predicted the
             policy's executed actions with R 0.05 in contact, against 0.74 fitted on rollouts (docs).
             True at training time fits it beside the denoiser on the demonstrations.
+        step_force_scale: The force (physical units) that an output of 1 of h_phi stands for; None
+            (default): h_phi predicts the force in the policy's `observation.force` normalisation.
+            `lerobot-ragdiff-fit-force --rollouts` sets it to the force cap (or the rollouts' highest
+            force): a DAgger base's statistics span its rollouts' spikes (PushT run AJ: 0 - 2.94
+            million, where users' limits are 4,000 - 9,000), and in that normalisation h_phi's fitting
+            error (0.01, 15,000 force units) was larger than the limits it is read against.
         aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
@@ -359,6 +366,7 @@ class RagDiffConfig(DiffusionConfig):
     force_head: bool = True
     force_model: str = "transition"
     step_force_model: bool = False
+    step_force_scale: float | None = None
     force_position_dims: tuple[int, ...] | None = None
     force_anchor_dims: tuple[int, ...] | None = None
     aux_hidden_dim: int = 256
@@ -448,6 +456,10 @@ class RagDiffConfig(DiffusionConfig):
         self.guidance.validate()
         if not isinstance(self.step_force_model, bool):
             raise ValueError(f"`step_force_model` must be true or false. Got {self.step_force_model!r}.")
+        scale = self.step_force_scale
+        if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float))
+                                  or not 0 < scale < math.inf):
+            raise ValueError(f"`step_force_scale` must be a positive, finite force or None. Got {scale!r}.")
         if self.step_force_model and dims is None:
             raise ValueError("`step_force_model` needs `force_position_dims`: the `observation.state` indices of "
                              "the tool position the actions command, from which it reads the commanded offset.")

@@ -131,8 +131,10 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
     for `steps` updates on `pairs` (collect_step_pairs: each row's force is the one after its action).
     With `force_cap`, forces above it are fitted as `force_cap`: h_phi is read against users' limits,
     and a few spikes orders of magnitude above them would otherwise dominate the squared error.
-    Returns the mean squared error (normalised force) before and after, the number of pairs and the
-    share of them capped."""
+    h_phi predicts the force in units of `step_force_scale`, set here to `force_cap` (without one, the
+    pairs' highest force), not in the policy's force normalisation, which may span far larger spikes.
+    Returns the mean squared error (in those units) before and after, the number of pairs, the share
+    of them capped and the scale."""
     from tqdm.auto import tqdm
 
     _check_fit_args(steps, batch_size, lr)
@@ -158,7 +160,9 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
         raise ValueError("`action` holds NaN or infinite values.")
     state = policy._state_features({k: v[:, None] for k, v in frames.items()}, step=0)
     inputs = (state, policy.stats.normalize(action, ACTION))
-    target = frames[OBS_FORCE].reshape(-1)
+    force = np.asarray(pairs[OBS_FORCE], dtype=np.float64)
+    policy.config.step_force_scale = float(force_cap if force_cap is not None else max(force.max(), 1e-6))
+    target = policy.step_force_target(frames[OBS_FORCE]).reshape(-1)
     policy.config.step_force_model = True
     policy.step_force_head = policy._make_step_force_head()
     head = policy.step_force_head
@@ -181,7 +185,8 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
     head.eval()
     with torch.no_grad():
         after = float(loss_of())
-    return {"mse_before": before, "mse_after": after, "frames": len(target), "capped": capped}
+    return {"mse_before": before, "mse_after": after, "frames": len(target), "capped": capped,
+            "scale": policy.config.step_force_scale}
 
 
 def _check_fit_args(steps, batch_size, lr) -> None:

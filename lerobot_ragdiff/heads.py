@@ -61,7 +61,8 @@ class ContactForceModel(nn.Module):
 
 
 class StepForceModel(nn.Module):
-    """MLP on (state features, action, commanded tool offset) -> normalised force one step later.
+    """MLP on (state features, action, commanded tool offset) -> force one step later, normalised or in
+    units of the config's `step_force_scale`.
 
     The offset is the commanded tool position minus the measured one, both in the action's
     normalisation, in units of `OFFSET_SCALE`: a position-controlled arm presses with a force that

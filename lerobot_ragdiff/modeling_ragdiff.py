@@ -309,12 +309,24 @@ class RagDiffPolicy(PreTrainedPolicy):
         nxt = min(1, self.config.n_obs_steps - 1)
         inputs = self._step_force_inputs(self._state_features(batch, step=0).detach(), batch[ACTION][:, 0].detach())
         pred = self.step_force_head(*inputs)
-        return F.mse_loss(pred, batch[OBS_FORCE][:, nxt].detach().reshape(pred.shape))
+        return F.mse_loss(pred, self.step_force_target(batch[OBS_FORCE][:, nxt].detach()).reshape(pred.shape))
+
+    def step_force_target(self, force: Tensor) -> Tensor:
+        """h_phi's target for a normalised `observation.force` (..., 1): the force in units of
+        `step_force_scale`, or as it is without one."""
+        scale = self.config.step_force_scale
+        return force if scale is None else self.stats.unnormalize(force, OBS_FORCE) / scale
+
+    def _step_force_in_physical_units(self, predicted):
+        """h_phi's prediction (...) as a force in physical units (...): times `step_force_scale`."""
+        scale = self.config.step_force_scale
+        return self._in_physical_units(predicted) if scale is None else (lambda x: predicted(x) * scale)
 
     def _step_force_fn(self, state: Tensor):
         """h_phi as the replan check and the per-step guardrail use it: normalised actions (..., A) ->
         predicted force in physical units (...), given normalised state features (..., F)."""
-        return self._in_physical_units(lambda action: self.step_force_head(*self._step_force_inputs(state, action)))
+        return self._step_force_in_physical_units(
+            lambda action: self.step_force_head(*self._step_force_inputs(state, action)))
 
     def _in_physical_units(self, normalised):
         """A force model's normalised prediction (...) as a force in physical units (...)."""
@@ -381,7 +393,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             s = torch.cat([self.stats.normalize(robot, OBS_STATE), s[..., n_state:]], dim=-1)
             return self.step_force_head(*self._step_force_inputs(s, x))
 
-        return self._in_physical_units(normalised)
+        return self._step_force_in_physical_units(normalised)
 
     def _state_feature_dim(self) -> int:
         dim = self.config.robot_state_feature.shape[0]

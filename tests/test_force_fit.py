@@ -166,7 +166,8 @@ def test_step_force_model_is_added_fitted_on_pairs_and_reloads(tmp_path):
     s = policy.stats
     state = torch.cat([s.normalize(torch.tensor(pairs[k], dtype=torch.float32), k) for k in (OBS_STATE, OBS_ENV_STATE)], -1)
     action = s.normalize(torch.tensor(pairs["action"], dtype=torch.float32), "action").requires_grad_(True)
-    force = s.unnormalize(policy.step_force_head(*policy._step_force_inputs(state, action))[:, None], OBS_FORCE)
+    assert fit["scale"] == policy.config.step_force_scale == pytest.approx(pairs[OBS_FORCE].max())
+    force = policy._step_force_fn(state)(action)  # physical units, as replanning and the guardrail read it
     (grad,) = torch.autograd.grad(force.sum(), action)
     per_m = 2.0 / float(pairs["action"][:, 2].max() - pairs["action"][:, 2].min())
     pressing = pairs[OBS_FORCE][:, 0] > 2.0
@@ -174,7 +175,7 @@ def test_step_force_model_is_added_fitted_on_pairs_and_reloads(tmp_path):
     assert slope == pytest.approx(-ARM_STIFFNESS / 1000.0, rel=0.3)
     policy.save_pretrained(tmp_path / "fitted")
     reloaded = RagDiffPolicy.from_pretrained(tmp_path / "fitted").eval()
-    assert reloaded.config.step_force_model
+    assert reloaded.config.step_force_model and reloaded.config.step_force_scale == policy.config.step_force_scale
     with torch.no_grad():
         inputs = policy._step_force_inputs(state[:5], action[:5].detach())
         assert torch.allclose(reloaded.step_force_head(*inputs), policy.step_force_head(*inputs))
@@ -190,11 +191,47 @@ def test_step_force_fit_caps_spikes_far_above_the_data():
     fit = fit_step_force_head(policy, spiked, steps=1500, lr=3e-3, progress=False, force_cap=cap)
     assert fit["capped"] == pytest.approx(0.05) and np.array_equal(spiked[OBS_FORCE], raw)  # the pairs kept
     assert fit["mse_after"] < 0.1 * fit["mse_before"] and fit["mse_after"] < 0.05
+    assert fit["scale"] == cap
     uncapped = contact_policy(pairs)
-    assert fit_step_force_head(uncapped, spiked, steps=1500, lr=3e-3, progress=False)["mse_after"] > 100.0
+    fit_step_force_head(uncapped, spiked, steps=1500, lr=3e-3, progress=False)
+    assert uncapped.config.step_force_scale == 1000.0 * cap  # the spikes set its range
+    clean = pressing_error(policy, pairs)
+    assert clean < 0.1 * cap and pressing_error(uncapped, pairs) > 3.0 * clean
     for bad in (-1.0, 0.0, math.nan, math.inf, True):
         with pytest.raises(ValueError, match="`force_cap` must be a positive, finite force"):
             fit_step_force_head(contact_policy(pairs), pairs, steps=1, progress=False, force_cap=bad)
+
+
+def pressing_error(policy, pairs) -> float:
+    """h_phi's mean absolute error (physical force) over the pairs that press, as replanning reads it."""
+    s = policy.stats
+    state = torch.cat([s.normalize(torch.tensor(pairs[k], dtype=torch.float32), k) for k in (OBS_STATE, OBS_ENV_STATE)], -1)
+    action = s.normalize(torch.tensor(pairs["action"], dtype=torch.float32), "action")
+    with torch.no_grad():
+        force = policy._step_force_fn(state)(action).numpy()
+    pressing = pairs[OBS_FORCE][:, 0] > 2.0
+    return float(np.abs(force - pairs[OBS_FORCE][:, 0])[pressing].mean())
+
+
+def test_step_force_model_resolves_forces_where_the_statistics_span_spikes(tmp_path):
+    # A DAgger base: its force statistics hold its rollouts' spikes (PushT run AJ: 0 - 2.94 million where
+    # users' limits are 4,000 - 9,000), h_phi is fitted on forces capped at the demonstrations' highest.
+    pairs = arm_pairs()
+    cap = float(pairs[OBS_FORCE].max())
+    stats_frames = dict(pairs, **{OBS_FORCE: np.r_[pairs[OBS_FORCE], [[1000.0 * cap]]]})
+    policy = contact_policy(stats_frames)
+    fit_step_force_head(policy, pairs, steps=1500, lr=3e-3, progress=False, force_cap=cap)
+    assert pressing_error(policy, pairs) < 0.1 * cap
+    # Predictions keep meaning a force after a reload, where the training-time loss reads the same target.
+    policy.save_pretrained(tmp_path / "fitted")
+    reloaded = RagDiffPolicy.from_pretrained(tmp_path / "fitted").eval()
+    assert reloaded.config.step_force_scale == cap
+    assert pressing_error(reloaded, pairs) == pytest.approx(pressing_error(policy, pairs))
+    force = policy.stats.normalize(torch.tensor([[cap], [0.5 * cap]]), OBS_FORCE)
+    assert torch.allclose(policy.step_force_target(force), torch.tensor([[1.0], [0.5]]), atol=1e-3)
+    for bad in (-1.0, 0.0, math.inf, math.nan, True, "big"):
+        with pytest.raises(ValueError, match="`step_force_scale` must be a positive, finite force"):
+            make_config(step_force_scale=bad)
 
 
 def test_step_force_fit_names_bad_input():

@@ -84,8 +84,9 @@ def main(argv: list[str] | None = None) -> None:
         out = save_fitted(policy, args.policy_path, args.output_dir)
     except ValueError as err:
         sys.exit(f"lerobot-ragdiff-fit-force: error: {err}")
-    print(f"{head} fitted for {args.steps} steps on {fit['frames']} frames{of}: mean squared error (normalised "
-          f"force) {fit['mse_before']:.4f} -> {fit['mse_after']:.4f}; wrote {out}")
+    units = f"force / {fit['scale']:.6g}" if "scale" in fit else "normalised force"
+    print(f"{head} fitted for {args.steps} steps on {fit['frames']} frames{of}: mean squared error ({units}) "
+          f"{fit['mse_before']:.4f} -> {fit['mse_after']:.4f}; wrote {out}")
 
 
 def _fit_on_rollouts(policy, args) -> dict:
