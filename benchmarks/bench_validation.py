@@ -34,6 +34,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from lerobot_ragdiff.bench import protocols, tasks  # noqa: E402
 from lerobot_ragdiff.bench.pipeline import TaskPipeline  # noqa: E402
@@ -117,7 +118,10 @@ def main() -> None:
     unit = "users" if args.protocol == "q2" else "episodes"
     for mode in modes:
         start = time.time()
-        episodes = run(task, mode, checkpoint, pipeline.memory_root, budget, first_seed=first, **overrides)
+        with tqdm(total=protocols.cell_size(task, args.protocol, budget), desc=f"{task} {args.protocol} {mode}",
+                  unit="ep", mininterval=10.0) as bar:
+            episodes = run(task, mode, checkpoint, pipeline.memory_root, budget, progress=bar, first_seed=first,
+                           **overrides)
         if args.protocol == "q2":
             after = {k: float(np.mean([e["violation_after_change"] for e in episodes if e["trial"] in trials]))
                      for k, trials in (("said", (1,)), ("unsaid", (2, 3)))}

@@ -118,6 +118,9 @@ GUIDANCE_SCALES: dict[str, dict[str, float | str | dict]] = {
     # Value guidance's force term through h_phi (`value_force_model`; g_phi's transition model does not
     # move this base): RAG-Diff 0.27 / 0.25, 0.28 / 0.22, 0.25 / 0.20 and 0.20 / 0.23 at value_scale
     # 0.15 / 0.3 / 0.5 / 1, against 0.21 / 0.37 through g_phi; the guardrail 0.25 / 0.17 at 0.3.
+    # On run AJ's base at EVAL_SAMPLING (run AL, 200 episodes, DP 0.578 / 0.176 / afford 0.023, h_phi
+    # in units of its cap): these settings 0.584 / 0.185 / 0.011, the guardrail 0.562 / 0.185 / 0.011;
+    # value_scale 0.6 0.521 / 0.216 / 0.008 (coverage -0.058 +- 0.022 paired). Still the pick.
     "pusht_constrained": {"attn_scale": 0.0, "replan_on_predicted_force": True, "guard_each_step": True,
                           "guard_iters": 12, "guard_max_step": 0.03, "guard_force_fraction": 0.7,
                           "value_force_model": "h_phi"},
