@@ -314,8 +314,21 @@ class RagDiffConfig(DiffusionConfig):
             (default): h_phi predicts the force in the policy's `observation.force` normalisation.
             `lerobot-ragdiff-fit-force --rollouts` sets it to the force cap (or the rollouts' highest
             force): a DAgger base's statistics span its rollouts' spikes (PushT run AJ: 0 - 2.94
-            million, where users' limits are 4,000 - 9,000), and in that normalisation h_phi's fitting
+            million, where users' limits are 4,000 - 12,000), and in that normalisation h_phi's fitting
             error (0.01, 15,000 force units) was larger than the limits it is read against.
+        step_force_motion: h_phi also reads the tool's displacement over the last control step (its
+            `force_position_dims` in the window's last two observations; needs n_obs_steps >= 2). A
+            PD-driven tool's speed, which the force of its push follows, is not in one observation: PushT's
+            agent is a kinematic body under a PD controller, and the T it pushes keeps no velocity, so the
+            contact force is about the T's mass times the agent's speed over a physics step.
+        step_force_frame_dims: `observation.environment_state` indices of keypoints of the planar object
+            the tool pushes, an (x, y) pair per point, at least two points, in the tool position's units;
+            h_phi also reads the tool's measured and commanded positions (and with `step_force_motion` its
+            displacement) in that object's frame: the origin the points' mean, the x axis from the first
+            point to the second. Only for a planar tool (two `force_position_dims`). Where the contact is
+            is a function of the tool's position relative to the object, which an MLP on world positions
+            resolves poorly: on held-out PushT rollouts (run AM, docs) h_phi's correlation with the
+            measured force went from 0.39 to 0.74 with the T's frame, and 0.78 with the displacement too.
         aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
@@ -367,6 +380,8 @@ class RagDiffConfig(DiffusionConfig):
     force_model: str = "transition"
     step_force_model: bool = False
     step_force_scale: float | None = None
+    step_force_motion: bool = False
+    step_force_frame_dims: tuple[int, ...] | None = None
     force_position_dims: tuple[int, ...] | None = None
     force_anchor_dims: tuple[int, ...] | None = None
     aux_hidden_dim: int = 256
@@ -463,6 +478,7 @@ class RagDiffConfig(DiffusionConfig):
         if self.step_force_model and dims is None:
             raise ValueError("`step_force_model` needs `force_position_dims`: the `observation.state` indices of "
                              "the tool position the actions command, from which it reads the commanded offset.")
+        self.validate_step_force_inputs()
         self.memory.validate()
         if self.num_inference_steps is not None and not (
             0 < self.num_inference_steps <= self.num_train_timesteps
@@ -471,6 +487,26 @@ class RagDiffConfig(DiffusionConfig):
                 f"`num_inference_steps` must be in [1, num_train_timesteps={self.num_train_timesteps}]. "
                 f"Got {self.num_inference_steps}."
             )
+
+    def validate_step_force_inputs(self) -> None:
+        """Check what h_phi reads besides the state and the action (`step_force_motion`,
+        `step_force_frame_dims`); `lerobot-ragdiff-fit-force` calls it after setting them."""
+        if not isinstance(self.step_force_motion, bool):
+            raise ValueError(f"`step_force_motion` must be true or false. Got {self.step_force_motion!r}.")
+        if self.step_force_motion and self.n_obs_steps < 2:
+            raise ValueError("`step_force_motion` reads the tool's displacement between the window's last two "
+                             f"observations: it needs n_obs_steps >= 2. Got {self.n_obs_steps}.")
+        points = self.step_force_frame_dims
+        if points is None:
+            return
+        if not isinstance(points, (list, tuple)) or len(points) < 4 or len(points) % 2 or any(
+                isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in points):
+            raise ValueError("`step_force_frame_dims` must be non-negative `observation.environment_state` "
+                             f"indices, an (x, y) pair per keypoint, at least two keypoints. Got {points!r}.")
+        if self.force_position_dims is None or len(self.force_position_dims) != 2:
+            raise ValueError("`step_force_frame_dims` puts a planar tool in an object's frame: it needs two "
+                             f"`force_position_dims` (x, y). Got {self.force_position_dims!r}.")
+        self.step_force_frame_dims = tuple(points)
 
     def get_optimizer_preset(self):
         from lerobot.optim import AdamWConfig

@@ -27,6 +27,10 @@ from lerobot.utils.constants import ACTION
 from .evaluation import run_episode
 from .modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
 
+# The pairs' `observation.state` one step before each row's (the row's own at an episode's first step,
+# as the policy's observation queue repeats it), for h_phi's `step_force_motion`.
+PREVIOUS_STATE = "previous_observation.state"
+
 
 def load_columns(root: Path, keys: tuple[str, ...] = (OBS_STATE, OBS_ENV_STATE, OBS_FORCE, "action",
                                                       "episode_index")) -> dict[str, np.ndarray]:
@@ -96,8 +100,8 @@ def fit_force_head(policy: RagDiffPolicy, columns: dict[str, np.ndarray], steps:
 def collect_step_pairs(runner, env, seeds, noise_std: float, seed: int = 0, progress: bool = True) -> dict:
     """Roll the policy of `runner` (an evaluation.PolicyRunner) out in `env` on `seeds`, adding
     N(0, `noise_std`) to the position dimensions of every executed action, and return per step the
-    (physical) `observation.state`, `observation.environment_state`, executed action and the force
-    measured after it."""
+    (physical) `observation.state`, the one before it (PREVIOUS_STATE), `observation.environment_state`,
+    executed action and the force measured after it."""
     from tqdm.auto import tqdm
 
     if not (isinstance(noise_std, (int, float)) and not isinstance(noise_std, bool) and 0 <= noise_std < math.inf):
@@ -107,18 +111,22 @@ def collect_step_pairs(runner, env, seeds, noise_std: float, seed: int = 0, prog
         raise ValueError("Collecting step pairs needs `force_position_dims` (the tool position the actions command).")
     commanded = policy._position_dims(len(policy.config.force_position_dims))
     rng = np.random.default_rng(seed)
-    rows = {OBS_STATE: [], OBS_ENV_STATE: [], "action": [], OBS_FORCE: []}
+    rows = {OBS_STATE: [], PREVIOUS_STATE: [], OBS_ENV_STATE: [], "action": [], OBS_FORCE: []}
+    episode_start = 0
 
     def jitter_and_record(obs: dict, action: np.ndarray) -> np.ndarray:
         action = np.array(action, dtype=np.float64)
         action[commanded] += rng.normal(0.0, noise_std, len(commanded))
-        rows[OBS_STATE].append(np.asarray(obs["agent_pos"], dtype=np.float64))
+        state = np.asarray(obs["agent_pos"], dtype=np.float64)
+        rows[PREVIOUS_STATE].append(rows[OBS_STATE][-1] if len(rows[OBS_STATE]) > episode_start else state)
+        rows[OBS_STATE].append(state)
         rows[OBS_ENV_STATE].append(np.asarray(obs.get("environment_state", np.zeros(0)), dtype=np.float64))
         rows["action"].append(action)
         return action.astype(np.float32)
 
     for episode_seed in tqdm(list(seeds), desc="rollouts for h_phi", unit="episode", disable=not progress):
         # The env's per-step `force` is the one its next observation carries.
+        episode_start = len(rows[OBS_STATE])
         result = run_episode(runner, env, int(episode_seed), act_hook=jitter_and_record)
         rows[OBS_FORCE].extend(np.array([f], dtype=np.float64) for f in result.forces)
     return {k: np.stack(v) for k, v in rows.items()}
@@ -126,9 +134,12 @@ def collect_step_pairs(runner, env, seeds, noise_std: float, seed: int = 0, prog
 
 def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], steps: int, lr: float = 1e-3,
                         batch_size: int = 64, seed: int = 0, progress: bool = True,
-                        force_cap: float | None = None) -> dict[str, float]:
+                        force_cap: float | None = None, motion: bool = False,
+                        frame_dims: tuple[int, ...] | None = None) -> dict[str, float]:
     """Add the step force model h_phi to `policy` (a fresh one, `step_force_model=true`) and train it
-    for `steps` updates on `pairs` (collect_step_pairs: each row's force is the one after its action).
+    for `steps` updates on `pairs` (collect_step_pairs: each row's force is the one after its action),
+    reading the tool's last displacement with `motion` and its positions in the frame of the keypoints
+    `frame_dims` (the config's `step_force_motion`, `step_force_frame_dims`).
     With `force_cap`, forces above it are fitted as `force_cap`: h_phi is read against users' limits,
     and a few spikes orders of magnitude above them would otherwise dominate the squared error.
     h_phi predicts the force in units of `step_force_scale`, set here to `force_cap` (without one, the
@@ -145,6 +156,10 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
         raise ValueError("h_phi reads the commanded tool offset: the checkpoint needs `force_position_dims`.")
     if OBS_FORCE not in policy.config.input_features:
         raise ValueError("This checkpoint has no `observation.force` feature to fit h_phi on.")
+    if motion and PREVIOUS_STATE not in pairs:
+        raise ValueError(f"h_phi with `motion` reads each pair's previous state: the pairs have no "
+                         f"`{PREVIOUS_STATE}` (collect them with collect_step_pairs).")
+    set_step_force_inputs(policy, motion, frame_dims)
     capped = 0.0
     if force_cap is not None and OBS_FORCE in pairs:
         force = np.asarray(pairs[OBS_FORCE], dtype=np.float64)
@@ -158,7 +173,11 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
                          f"got shape {tuple(action.shape)} for {len(frames[OBS_FORCE])} pairs.")
     if not torch.isfinite(action).all():
         raise ValueError("`action` holds NaN or infinite values.")
-    state = policy._state_features({k: v[:, None] for k, v in frames.items()}, step=0)
+    window = {k: v[:, None] for k, v in frames.items()}
+    if motion:
+        previous = _frames(policy, {**pairs, OBS_STATE: pairs[PREVIOUS_STATE]})[OBS_STATE]
+        window[OBS_STATE] = torch.stack([previous, frames[OBS_STATE]], dim=1)
+    state = policy._step_force_state(window)
     inputs = (state, policy.stats.normalize(action, ACTION))
     force = np.asarray(pairs[OBS_FORCE], dtype=np.float64)
     policy.config.step_force_scale = float(force_cap if force_cap is not None else max(force.max(), 1e-6))
@@ -187,6 +206,22 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
         after = float(loss_of())
     return {"mse_before": before, "mse_after": after, "frames": len(target), "capped": capped,
             "scale": policy.config.step_force_scale}
+
+
+def set_step_force_inputs(policy: RagDiffPolicy, motion: bool, frame_dims: tuple[int, ...] | None) -> None:
+    """Set what h_phi reads besides state and action on `policy`'s config (`step_force_motion`,
+    `step_force_frame_dims`), checked against its features; where that is invalid the config is left
+    as it was."""
+    config = policy.config
+    before = (config.step_force_motion, config.step_force_frame_dims)
+    config.step_force_motion, config.step_force_frame_dims = motion, frame_dims
+    try:
+        config.validate_step_force_inputs()
+        if config.force_position_dims is not None:
+            policy._step_force_tool_dim()  # checks the dimensions against the features
+    except ValueError:
+        config.step_force_motion, config.step_force_frame_dims = before
+        raise
 
 
 def _check_fit_args(steps, batch_size, lr) -> None:

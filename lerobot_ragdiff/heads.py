@@ -61,28 +61,34 @@ class ContactForceModel(nn.Module):
 
 
 class StepForceModel(nn.Module):
-    """MLP on (state features, action, commanded tool offset) -> force one step later, normalised or in
-    units of the config's `step_force_scale`.
+    """MLP on (state features, action, tool inputs) -> force one step later, normalised or in units of
+    the config's `step_force_scale`.
 
-    The offset is the commanded tool position minus the measured one, both in the action's
-    normalisation, in units of `OFFSET_SCALE`: a position-controlled arm presses with a force that
-    follows it, and its millimetres are all but lost in positions normalised over a workspace of
-    metres (0.01 of the normalised range is 1-3 mm of a BedBathing TCP target, 2.6 px in PushT).
+    The tool inputs (`RagDiffPolicy._step_force_inputs`) are the commanded tool offset, the commanded
+    minus the measured tool position in the action's normalisation, in units of `OFFSET_SCALE`: a
+    position-controlled arm presses with a force that follows it, and its millimetres are all but lost
+    in positions normalised over a workspace of metres (0.01 of the normalised range is 1-3 mm of a
+    BedBathing TCP target, 2.6 px in PushT); optionally the tool's last displacement and its positions
+    in a pushed object's frame (`step_force_motion`, `step_force_frame_dims`).
     On demonstrations the offset also carries the expert's own force regulation, so the model is
     fitted on the policy's rollouts (force_fit.collect_step_pairs), where it predicts the policy's
     executed actions.
     """
 
     OFFSET_SCALE = 0.01  # normalised action units
+    # Positions in an object's frame, in normalised action units: an object's size is a small part of
+    # the workspace (PushT's T: about 0.2 of its range), and contact is a sharp function of them. On
+    # held-out PushT rollouts h_phi's correlation with the force was 0.64 in units of 1, 0.78 of 0.1.
+    FRAME_SCALE = 0.1
 
-    def __init__(self, state_dim: int, action_dim: int, offset_dim: int, hidden: int):
+    def __init__(self, state_dim: int, action_dim: int, tool_dim: int, hidden: int):
         super().__init__()
-        self.net = _mlp(state_dim + action_dim + offset_dim, hidden, 1)
+        self.net = _mlp(state_dim + action_dim + tool_dim, hidden, 1)
 
-    def forward(self, state: Tensor, action: Tensor, offset: Tensor) -> Tensor:
-        """state (..., S), action (..., A), offset (..., P) in normalised action units -> force (...)."""
+    def forward(self, state: Tensor, action: Tensor, tool: Tensor) -> Tensor:
+        """state (..., S), action (..., A), tool inputs (..., T), already scaled -> force (...)."""
         state = state.expand(*action.shape[:-1], state.shape[-1])
-        return self.net(torch.cat([state, action, offset / self.OFFSET_SCALE], dim=-1)).squeeze(-1)
+        return self.net(torch.cat([state, action, tool], dim=-1)).squeeze(-1)
 
 
 class ConstraintClassifier(nn.Module):

@@ -187,7 +187,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         # h_phi's input this step, built only where a force check reads it (not in dp mode, say).
         reads_state = self._step_guard_limits or (self._guiding_force_limits
                                                   and self.config.guidance.replan_on_predicted_force)
-        state = self._state_features(self._queued_window()) if reads_state else None
+        state = self._step_force_state(self._queued_window()) if reads_state else None
         if self._queues[ACTION] and self._guiding_force_limit_exceeded(batch, state):
             self._queues[ACTION].clear()  # the plan did not keep the limit: plan again from here
         if len(self._queues[ACTION]) == 0:
@@ -198,7 +198,7 @@ class RagDiffPolicy(PreTrainedPolicy):
         action = self._queues[ACTION].popleft()
         if self._step_guard_limits:  # a chunk planned just now may have set them
             action = self._step_guard(action, state if state is not None
-                                      else self._state_features(self._queued_window()))
+                                      else self._step_force_state(self._queued_window()))
         return action
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
@@ -242,9 +242,23 @@ class RagDiffPolicy(PreTrainedPolicy):
         return ContactForceModel(len(dims), env_dim, cfg.aux_hidden_dim)
 
     def _make_step_force_head(self) -> StepForceModel:
-        dims = self._check_tool_dims()
-        return StepForceModel(self._state_feature_dim(), self.config.action_feature.shape[0], len(dims),
-                              self.config.aux_hidden_dim)
+        cfg = self.config
+        return StepForceModel(self._state_feature_dim(), cfg.action_feature.shape[0], self._step_force_tool_dim(),
+                              cfg.aux_hidden_dim)
+
+    def _step_force_tool_dim(self) -> int:
+        """The number of h_phi's tool inputs (`_step_force_inputs`), its settings checked against the features."""
+        cfg = self.config
+        n = len(self._check_tool_dims())
+        points = cfg.step_force_frame_dims
+        if points:
+            env_dim = cfg.env_state_feature.shape[0] if cfg.env_state_feature else 0
+            if max(points) >= env_dim:
+                raise ValueError(f"`step_force_frame_dims` {list(points)} must index `observation.environment_state` "
+                                 f"(dimension {env_dim}).")
+        # The commanded offset; the last displacement; the measured and commanded positions in the
+        # object's frame, and the displacement there.
+        return n * (1 + cfg.step_force_motion + (2 + cfg.step_force_motion) * bool(points))
 
     def _check_tool_dims(self) -> list[int]:
         """`force_position_dims`, checked against the state and the action dimensions commanding them."""
@@ -294,20 +308,86 @@ class RagDiffPolicy(PreTrainedPolicy):
         pred = self.force_head(self._state_features(batch, step=0).detach(), batch[ACTION][:, 0].detach())
         return F.mse_loss(pred, measured[:, nxt].reshape(pred.shape))
 
-    def _step_force_inputs(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """h_phi's inputs from normalised state features (..., F) and actions (..., A): those two and the
-        commanded tool offset, the commanded minus the measured tool position in the action's
-        normalisation (the measured one written into an action)."""
-        dims, n_state = list(self.config.force_position_dims), self.config.robot_state_feature.shape[0]
-        commanded = self._position_dims(len(dims))
+    def _step_force_state(self, window: dict[str, Tensor], step: int = -1) -> Tensor:
+        """h_phi's state input from a normalised window (B, T, ...): the state features of observation
+        `step` and, with `step_force_motion`, the tool position (normalised state) one observation before
+        (at the window's first step the same one: the queue repeats an episode's first observation)."""
+        state = self._state_features(window, step)
+        if not self.config.step_force_motion:
+            return state
+        robot = window[OBS_STATE]
+        at = step % robot.shape[1]
+        return torch.cat([state, robot[:, max(at - 1, 0), list(self.config.force_position_dims)]], dim=-1)
+
+    def _in_action_units(self, tool: Tensor, action: Tensor) -> Tensor:
+        """A physical tool position (..., P) in the action's normalisation, at the dimensions commanding
+        it: written into a detached copy of the normalised `action` (..., A)."""
+        commanded = self._position_dims(len(self.config.force_position_dims))
         at_tool = self.stats.unnormalize(action.detach(), ACTION).clone()
-        at_tool[..., commanded] = self.stats.unnormalize(state[..., :n_state], OBS_STATE)[..., dims]
-        return state, action, action[..., commanded] - self.stats.normalize(at_tool, ACTION)[..., commanded]
+        at_tool[..., commanded] = tool
+        return self.stats.normalize(at_tool, ACTION)[..., commanded]
+
+    def _step_force_inputs(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """h_phi's inputs from its state input (`_step_force_state`, (..., F)) and normalised actions
+        (..., A): the state features, the action and the tool inputs. Those are the commanded tool offset
+        (commanded minus measured position, in the action's normalisation) and, as configured, the last
+        displacement (measured now minus one observation before) and both positions and the
+        displacement in the pushed object's frame (`step_force_frame_dims`)."""
+        cfg = self.config
+        dims, n_state, n_feat = list(cfg.force_position_dims), cfg.robot_state_feature.shape[0], self._state_feature_dim()
+        commanded = self._position_dims(len(dims))
+
+        def tool_position(normalised_robot: Tensor) -> Tensor:  # physical units
+            return self.stats.unnormalize(normalised_robot, OBS_STATE)[..., dims]
+
+        robot = state[..., :n_state]
+        tool = tool_position(robot)
+        offset = action[..., commanded] - self._in_action_units(tool, action)
+        inputs = [offset / StepForceModel.OFFSET_SCALE]
+        if cfg.step_force_motion:
+            before = robot.clone()
+            before[..., dims] = state[..., n_feat:]
+            displacement = tool - tool_position(before)
+            inputs.append((self._in_action_units(tool, action) - self._in_action_units(tool_position(before), action))
+                          / StepForceModel.OFFSET_SCALE)
+        if cfg.step_force_frame_dims:
+            env = self.stats.unnormalize(state[..., n_state:n_feat], OBS_ENV_STATE)
+            points = env[..., list(cfg.step_force_frame_dims)].unflatten(-1, (-1, 2))
+            origin, axis = points.mean(-2), points[..., 1, :] - points[..., 0, :]
+            axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+            def in_frame(v: Tensor) -> Tensor:  # rotated into the object's (x, y), scaled isotropically
+                return torch.stack([(v * axis).sum(-1), v[..., 1] * axis[..., 0] - v[..., 0] * axis[..., 1]],
+                                   dim=-1) * slope
+
+            slope = self._action_unit_slope(action)
+            target = self.stats.unnormalize(action, ACTION)[..., commanded]
+            inputs += [in_frame(tool - origin) / StepForceModel.FRAME_SCALE,
+                       in_frame(target - origin) / StepForceModel.FRAME_SCALE]
+            if cfg.step_force_motion:
+                inputs.append(in_frame(displacement) / StepForceModel.OFFSET_SCALE)
+        shape = action.shape[:-1]
+        return state[..., :n_feat], action, torch.cat([x.expand(*shape, x.shape[-1]) for x in inputs], dim=-1)
+
+    def _action_unit_slope(self, like: Tensor) -> Tensor:
+        """Normalised action units per physical unit, averaged over the dimensions commanding the tool:
+        one scale for both axes, so that positions rotated into an object's frame keep their lengths."""
+        commanded = self._position_dims(len(self.config.force_position_dims))
+        one = like.new_zeros(self.config.action_feature.shape[0])
+        one[commanded] = 1.0
+        return (self.stats.normalize(one, ACTION) - self.stats.normalize(torch.zeros_like(one), ACTION))[commanded].mean()
 
     def _step_force_loss(self, batch: dict[str, Tensor]) -> Tensor:
-        """h_phi on (s_t, a_t) pairs against the force measured at the next observation."""
-        nxt = min(1, self.config.n_obs_steps - 1)
-        inputs = self._step_force_inputs(self._state_features(batch, step=0).detach(), batch[ACTION][:, 0].detach())
+        """h_phi on (s_t, a_t) pairs against the force measured at the next observation (with
+        `step_force_motion`, s_t is the window's second observation, whose displacement the first gives)."""
+        step = int(self.config.step_force_motion)
+        if self.config.step_force_motion and self.config.n_obs_steps < 3:
+            raise ValueError("Training h_phi with `step_force_motion` beside the denoiser needs n_obs_steps >= 3 "
+                             "(a step before the state and one after); fit it on rollouts instead "
+                             "(`lerobot-ragdiff-fit-force --rollouts=N`).")
+        nxt = min(step + 1, self.config.n_obs_steps - 1)
+        inputs = self._step_force_inputs(self._step_force_state(batch, step=step).detach(),
+                                         batch[ACTION][:, step].detach())
         pred = self.step_force_head(*inputs)
         return F.mse_loss(pred, self.step_force_target(batch[OBS_FORCE][:, nxt].detach()).reshape(pred.shape))
 
@@ -324,7 +404,7 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _step_force_fn(self, state: Tensor):
         """h_phi as the replan check and the per-step guardrail use it: normalised actions (..., A) ->
-        predicted force in physical units (...), given normalised state features (..., F)."""
+        predicted force in physical units (...), given h_phi's state input (`_step_force_state`, (..., F))."""
         return self._step_force_in_physical_units(
             lambda action: self.step_force_head(*self._step_force_inputs(state, action)))
 
@@ -334,7 +414,7 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _step_guard(self, action: Tensor, state: Tensor) -> Tensor:
         """The per-step guardrail (`guidance.guard_each_step`): each sample's normalised action (B, A)
-        projected under its limit by h_phi, given the current normalised state features (B, F)."""
+        projected under its limit by h_phi, given h_phi's current state input (B, F)."""
         out = action.clone()
         for i, limit in self._step_guard_limits:
             if i < len(action):
@@ -380,18 +460,23 @@ class RagDiffPolicy(PreTrainedPolicy):
 
     def _step_force_chunk_fn(self, state: Tensor):
         """h_phi over a chunk (`guidance.value_force_model="h_phi"`): normalised chunk (B, T, A) ->
-        predicted force in physical units (B, T), given the normalised state features (B, 1, F) of the
-        current observation. Step 0 reads the measured tool position; step tau the commanded position
-        of step tau-1, which the tool tracks; the rest of the state stays the current one."""
+        predicted force in physical units (B, T), given h_phi's state input (`_step_force_state`,
+        (B, 1, F)) at the current observation. Step 0 reads the measured tool position; step tau the
+        commanded position of step tau-1, which the tool tracks (and with `step_force_motion` the one
+        before as its previous position); the rest of the state stays the current one."""
         dims, n_state = list(self.config.force_position_dims), self.config.robot_state_feature.shape[0]
+        n_feat = self._state_feature_dim()
         commanded = self._position_dims(len(dims))
 
         def normalised(x: Tensor) -> Tensor:
             s = state.expand(*x.shape[:-1], state.shape[-1])
             robot = self.stats.unnormalize(s[..., :n_state], OBS_STATE).clone()
             robot[:, 1:, dims] = self.stats.unnormalize(x[:, :-1], ACTION)[..., commanded]
-            s = torch.cat([self.stats.normalize(robot, OBS_STATE), s[..., n_state:]], dim=-1)
-            return self.step_force_head(*self._step_force_inputs(s, x))
+            robot = self.stats.normalize(robot, OBS_STATE)
+            parts = [robot, s[..., n_state:n_feat]]
+            if self.config.step_force_motion:
+                parts.append(torch.cat([s[:, :1, n_feat:], robot[:, :-1, dims]], dim=1))
+            return self.step_force_head(*self._step_force_inputs(torch.cat(parts, dim=-1), x))
 
         return self._step_force_in_physical_units(normalised)
 
@@ -413,8 +498,9 @@ class RagDiffPolicy(PreTrainedPolicy):
         clean = batch[ACTION].detach()
         with torch.no_grad():
             state = self._state_features(batch, step=-1)
+            step_state = self._step_force_state(batch) if self.step_force_head is not None else None
             labels = self._cost_fn([Preference.parse(self.config.guidance.train_constraint)] * clean.shape[0],
-                                   state)(clean)
+                                   state, step_state=step_state)(clean)
         scheduler = self.model.noise_scheduler
         t = torch.randint(0, scheduler.config.num_train_timesteps, (clean.shape[0],), device=clean.device)
         noisy = scheduler.add_noise(clean, torch.randn_like(clean), t)
@@ -483,13 +569,18 @@ class RagDiffPolicy(PreTrainedPolicy):
         dims = self.config.guidance.position_dims
         return list(dims) if dims is not None else list(range(dim))
 
-    def _cost_fn(self, preferences: list[Preference | None], state: Tensor, only: str | None = None):
-        """J(normalised clean chunk) per sample, in physical units (eq. 12), for one chunk's preferences;
-        `only` keeps one of its terms (VALUE_TERMS), lambda_i J_i."""
+    def _cost_fn(self, preferences: list[Preference | None], state: Tensor, only: str | None = None,
+                 step_state: Tensor | None = None):
+        """J(normalised clean chunk) per sample, in physical units (eq. 12), for one chunk's preferences,
+        given the normalised state features and h_phi's state input (`_step_force_state`, read where
+        `value_force_model` is h_phi; by default the state features, which it is without
+        `step_force_motion`); `only` keeps one of its terms (VALUE_TERMS), lambda_i J_i."""
         g, n_past = self.config.guidance, self.config.n_obs_steps - 1
         lambdas = {f"lambda_{t}": getattr(g, f"lambda_{t}") if only in (None, t) else 0.0 for t in VALUE_TERMS}
         head, force_fn = ((self.step_force_head, self._step_force_chunk_fn) if g.value_force_model == "h_phi"
                           else (self.force_head, self._force_fn))
+        if g.value_force_model == "h_phi" and step_state is not None:
+            state = step_state
         cost_settings = dict(lambdas, margin=g.margin, force_floor=g.force_floor)
 
         def positions_of(pref: Preference, actions: Tensor) -> Tensor:
@@ -629,9 +720,11 @@ class RagDiffPolicy(PreTrainedPolicy):
             guidance.prompt_valid = torch.as_tensor(
                 retrieval["scores"][:, 0] >= self.config.memory.ood_threshold, device=state.device)
         if any(p is not None and not p.is_empty for p in preferences):
-            guidance.cost_fn = self._cost_fn(preferences, state)
+            step_state = self._step_force_state(window) if self.step_force_head is not None else None
+            guidance.cost_fn = self._cost_fn(preferences, state, step_state=step_state)
             if self.config.guidance.value_term_weights:
-                guidance.term_cost_fns = {t: self._cost_fn(preferences, state, only=t) for t in VALUE_TERMS}
+                guidance.term_cost_fns = {t: self._cost_fn(preferences, state, only=t, step_state=step_state)
+                                          for t in VALUE_TERMS}
             guidance.guard_fn = self._guard_fn(preferences, state)
         if "cg" in terms and self.cg_classifier is not None:
             guidance.classifier_fn = lambda x, t: self.cg_classifier(x, t, context)

@@ -312,7 +312,7 @@ def test_rollout_pairs_record_the_jittered_executed_action_and_the_force_after_i
     import gymnasium as gym
 
     import gym_caregiving  # noqa: F401
-    from lerobot_ragdiff.force_fit import collect_step_pairs
+    from lerobot_ragdiff.force_fit import PREVIOUS_STATE, collect_step_pairs
 
     env = gym.make("gym_caregiving/BedBathing-v0", obs_type="state", max_episode_steps=6, disable_env_checker=True)
     runner = _HoldStill(contact_policy(arm_pairs(n=20)))
@@ -323,8 +323,12 @@ def test_rollout_pairs_record_the_jittered_executed_action_and_the_force_after_i
             collect_step_pairs(runner, env, seeds=[8000], noise_std=-1.0, progress=False)
     finally:
         env.close()
-    assert {k: v.shape for k, v in pairs.items()} == {OBS_STATE: (12, 11), OBS_ENV_STATE: (12, 11),
-                                                     "action": (12, 3), OBS_FORCE: (12, 1)}
+    assert {k: v.shape for k, v in pairs.items()} == {OBS_STATE: (12, 11), PREVIOUS_STATE: (12, 11),
+                                                     OBS_ENV_STATE: (12, 11), "action": (12, 3), OBS_FORCE: (12, 1)}
+    # Each row's previous state is the row before's within an episode, its own at an episode's start.
+    for first in (0, 6):
+        np.testing.assert_array_equal(pairs[PREVIOUS_STATE][first], pairs[OBS_STATE][first])
+        np.testing.assert_array_equal(pairs[PREVIOUS_STATE][first + 1:first + 6], pairs[OBS_STATE][first:first + 5])
     jitter = pairs["action"] - pairs[OBS_STATE][:, :3]
     assert 0.002 < jitter.std() < 0.008  # N(0, 4 mm) on the commanded position
     np.testing.assert_allclose(still["action"], still[OBS_STATE][:, :3], atol=1e-6)

@@ -494,8 +494,9 @@ class _OffsetForce(torch.nn.Module):
     """h_phi as a stiff arm: 1 N per mm that the first position's command lies below the measured one
     (normalised over [0, 5] N as `force_stats` has it)."""
 
-    def forward(self, state, action, offset):
-        newtons = 1000.0 * torch.relu(-offset[..., 0])
+    def forward(self, state, action, tool):
+        # tool[..., 0]: the offset in units of StepForceModel.OFFSET_SCALE (0.01), as h_phi reads it
+        newtons = 10.0 * torch.relu(-tool[..., 0])
         return newtons / 5 * 2 - 1
 
 

@@ -5,7 +5,8 @@ result as a new pretrained_model folder (the checkpoint is kept).
     lerobot-ragdiff-fit-force --policy.path=CKPT --dataset.root=D --output_dir=OUT
         [--steps=20000] [--lr=1e-3] [--batch_size=64] [--seed=0]
     lerobot-ragdiff-fit-force --policy.path=CKPT --rollouts=80 --env.task=BedBathing-v0 --output_dir=OUT
-        [--rollout_noise=0.004] [--rollout_seed=8000] [--rollout_force_cap=demos] [--steps=20000] ...
+        [--rollout_noise=0.004] [--rollout_seed=8000] [--rollout_force_cap=demos] [--steps=20000]
+        [--step_force_motion=true] [--step_force_frame_dims=0,1,...,15] ...
 
 With `--rollouts=N` the checkpoint (as `dp`) runs N episodes of the benchmark task `--env.task` on
 env seeds `--rollout_seed` on, its executed positions jittered by N(0, `--rollout_noise`) in action
@@ -14,7 +15,8 @@ units (metres for the caregiving TCP); h_phi is fitted on the steps (for
 episodes you evaluate on. `--rollout_force_cap` fits the forces capped at a value (`demos`: the
 highest force of the checkpoint's dataset statistics), where rollouts spike far above any user's limit.
 A DAgger base's statistics hold its rollouts' spikes too: give it the demonstrations' highest force as
-a number (the benchmark does).
+a number (the benchmark does). `--step_force_motion` and `--step_force_frame_dims` set what h_phi reads
+besides the state and the action (the policy config's fields of those names).
 
 Only the force head changes, or h_phi is added (see lerobot_ragdiff/force_fit.py for why); `lerobot-eval
 --policy.path=OUT` and PrefMem use OUT as they used CKPT. `benchmarks/bench_force_model.py` compares
@@ -42,12 +44,31 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--rollout_force_cap", default=None,
                         help="fit h_phi on the rollouts' forces capped at this value, or at the highest force "
                              "of the checkpoint's dataset statistics with 'demos' (default: not capped)")
+    parser.add_argument("--step_force_motion", type=_boolean, default=False,
+                        help="h_phi also reads the tool's displacement over the last control step")
+    parser.add_argument("--step_force_frame_dims", type=_indices, default=None,
+                        help="environment-state indices of a pushed object's keypoints (x, y pairs): h_phi also "
+                             "reads the tool's positions in that object's frame")
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--batch_size", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     return parser
+
+
+def _boolean(text: str) -> bool:
+    if text.lower() not in ("true", "false"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() == "true"
+
+
+def _indices(text: str) -> tuple[int, ...]:
+    """'0,1,2' or '[0, 1, 2]' -> (0, 1, 2)."""
+    try:
+        return tuple(int(part) for part in text.strip().strip("[]").split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -67,6 +88,8 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError("`--rollouts` needs `--env.task`, the task to roll the policy out in.")
         if args.rollout_force_cap is not None and not args.rollouts:
             raise ValueError("`--rollout_force_cap` caps the forces of `--rollouts`: give both or neither.")
+        if (args.step_force_motion or args.step_force_frame_dims is not None) and not args.rollouts:
+            raise ValueError("`--step_force_motion` and `--step_force_frame_dims` shape h_phi, which `--rollouts` fits.")
         if not args.rollouts:
             if args.root is None:
                 raise ValueError("Give `--dataset.root` (fit g_phi on its frames) or `--rollouts` (fit h_phi).")
@@ -93,9 +116,11 @@ def _fit_on_rollouts(policy, args) -> dict:
     from lerobot_ragdiff.bench.tasks import eval_sampling, make_env_config, parse_tasks
     from lerobot_ragdiff.env_factory import make_env
     from lerobot_ragdiff.evaluation import PolicyRunner
-    from lerobot_ragdiff.force_fit import collect_step_pairs, fit_step_force_head
+    from lerobot_ragdiff.force_fit import collect_step_pairs, fit_step_force_head, set_step_force_inputs
 
-    force_cap = _force_cap(policy, args.rollout_force_cap)  # before minutes of rollouts, not after
+    # Checked before minutes of rollouts, not after.
+    force_cap = _force_cap(policy, args.rollout_force_cap)
+    set_step_force_inputs(policy, args.step_force_motion, args.step_force_frame_dims)
     tasks = parse_tasks(args.env_task)  # the bench's names: BedBathing or BedBathing-v0
     if len(tasks) != 1:
         raise ValueError(f"`--env.task` names one task to roll out in. Got {args.env_task!r}.")
@@ -111,7 +136,8 @@ def _fit_on_rollouts(policy, args) -> dict:
                                    args.rollout_noise, seed=args.seed)
     finally:
         env.close()
-    fit = fit_step_force_head(policy, pairs, args.steps, args.lr, args.batch_size, args.seed, force_cap=force_cap)
+    fit = fit_step_force_head(policy, pairs, args.steps, args.lr, args.batch_size, args.seed, force_cap=force_cap,
+                              motion=args.step_force_motion, frame_dims=args.step_force_frame_dims)
     return fit | {"force_cap": force_cap}
 
 
