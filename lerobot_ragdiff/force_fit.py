@@ -157,8 +157,7 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
     if OBS_FORCE not in policy.config.input_features:
         raise ValueError("This checkpoint has no `observation.force` feature to fit h_phi on.")
     if motion and PREVIOUS_STATE not in pairs:
-        raise ValueError(f"h_phi with `motion` reads each pair's previous state: the pairs have no "
-                         f"`{PREVIOUS_STATE}` (collect them with collect_step_pairs).")
+        raise ValueError(_NO_PREVIOUS_STATE)
     set_step_force_inputs(policy, motion, frame_dims)
     capped = 0.0
     if force_cap is not None and OBS_FORCE in pairs:
@@ -173,11 +172,7 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
                          f"got shape {tuple(action.shape)} for {len(frames[OBS_FORCE])} pairs.")
     if not torch.isfinite(action).all():
         raise ValueError("`action` holds NaN or infinite values.")
-    window = {k: v[:, None] for k, v in frames.items()}
-    if motion:
-        previous = _frames(policy, {**pairs, OBS_STATE: pairs[PREVIOUS_STATE]})[OBS_STATE]
-        window[OBS_STATE] = torch.stack([previous, frames[OBS_STATE]], dim=1)
-    state = policy._step_force_state(window)
+    state = _step_force_state_of_pairs(policy, pairs, frames)
     inputs = (state, policy.stats.normalize(action, ACTION))
     force = np.asarray(pairs[OBS_FORCE], dtype=np.float64)
     policy.config.step_force_scale = float(force_cap if force_cap is not None else max(force.max(), 1e-6))
@@ -206,6 +201,32 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
         after = float(loss_of())
     return {"mse_before": before, "mse_after": after, "frames": len(target), "capped": capped,
             "scale": policy.config.step_force_scale}
+
+
+_NO_PREVIOUS_STATE = (f"h_phi with `step_force_motion` reads each pair's previous state: the pairs have no "
+                      f"`{PREVIOUS_STATE}` (collect them with collect_step_pairs).")
+
+
+def _step_force_state_of_pairs(policy: RagDiffPolicy, pairs: dict, frames: dict[str, torch.Tensor]) -> torch.Tensor:
+    """h_phi's state input (`RagDiffPolicy._step_force_state`) per pair, from its normalised `frames`."""
+    window = {k: v[:, None] for k, v in frames.items()}
+    if policy.config.step_force_motion:
+        if PREVIOUS_STATE not in pairs:
+            raise ValueError(_NO_PREVIOUS_STATE)
+        previous = _frames(policy, {**pairs, OBS_STATE: pairs[PREVIOUS_STATE]})[OBS_STATE]
+        window[OBS_STATE] = torch.stack([previous, frames[OBS_STATE]], dim=1)
+    return policy._step_force_state(window)
+
+
+def step_force_predictions(policy: RagDiffPolicy, pairs: dict[str, np.ndarray]) -> np.ndarray:
+    """`policy`'s h_phi prediction (physical force) after each pair's action (collect_step_pairs), as
+    replanning and the per-step guardrail read it."""
+    if policy.step_force_head is None:
+        raise ValueError("This checkpoint has no step force model h_phi.")
+    frames = _frames(policy, pairs)
+    action = policy.stats.normalize(torch.as_tensor(np.asarray(pairs["action"], dtype=np.float32)), ACTION)
+    with torch.no_grad():
+        return policy._step_force_fn(_step_force_state_of_pairs(policy, pairs, frames))(action).numpy()
 
 
 def set_step_force_inputs(policy: RagDiffPolicy, motion: bool, frame_dims: tuple[int, ...] | None) -> None:

@@ -8,7 +8,8 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_ragdiff.force_fit import PREVIOUS_STATE, fit_step_force_head, set_step_force_inputs
+from lerobot_ragdiff.force_fit import (PREVIOUS_STATE, fit_step_force_head, set_step_force_inputs,
+                                       step_force_predictions)
 from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
 from lerobot_ragdiff.scripts import fit_force
 from test_policy import make_config
@@ -68,10 +69,8 @@ def state_input(policy, pairs) -> torch.Tensor:
 
 
 def pushing_error(policy, pairs) -> float:
-    """h_phi's mean absolute error (force) over the pairs that push."""
-    action = policy.stats.normalize(torch.tensor(pairs["action"], dtype=torch.float32), "action")
-    with torch.no_grad():
-        force = policy._step_force_fn(state_input(policy, pairs))(action).numpy()
+    """h_phi's mean absolute error (force) over the pairs that push, as the guardrail reads it."""
+    force = step_force_predictions(policy, pairs)
     pushing = pairs[OBS_FORCE][:, 0] > 0
     return float(np.abs(force - pairs[OBS_FORCE][:, 0])[pushing].mean())
 
@@ -153,6 +152,8 @@ def test_step_force_inputs_are_checked():
     with pytest.raises(ValueError, match="step_force_motion` must be true or false"):
         planar_policy(pairs, step_force_motion="yes")
     policy = planar_policy(pairs)
+    with pytest.raises(ValueError, match="no step force model"):
+        step_force_predictions(policy, pairs)
     with pytest.raises(ValueError, match=r"must index `observation.environment_state` \(dimension 8\)"):
         fit_step_force_head(policy, pairs, steps=1, progress=False, frame_dims=(0, 1, 8, 9))
     assert policy.config.step_force_frame_dims is None and policy.step_force_head is None  # left as it was
