@@ -217,7 +217,10 @@ def test_only_the_force_fit_tasks_use_a_refitted_checkpoint(tmp_path):
         expected = STEP_FITTED if task in STEP_FIT_TASKS else FITTED if task in FORCE_FIT_TASKS else CHECKPOINT
         assert pipeline.checkpoint == pipeline.dir / expected
     for task, flags in STEP_FIT_TASKS.items():  # the task's fit flags reach lerobot-ragdiff-fit-force
-        args = TaskPipeline(task, BUDGETS["full"], tmp_path).step_fit_args()
+        pipeline = TaskPipeline(task, BUDGETS["full"], tmp_path)
+        pipeline.demonstrations_force_max = lambda: 160327.5  # "demos": the demonstrations' statistics
+        args = pipeline.step_fit_args()
+        flags = flags | ({"rollout_force_cap": 160327.5} if flags.get("rollout_force_cap") == "demos" else {})
         assert flags and all(f"--{k}={v}" in args for k, v in flags.items()), args
     # A given checkpoint stands in for training and DAgger; the fits still run on it, into copies.
     for task in TASKS:
@@ -227,6 +230,7 @@ def test_only_the_force_fit_tasks_use_a_refitted_checkpoint(tmp_path):
         expected = STEP_FITTED if task in STEP_FIT_TASKS else FITTED if task in FORCE_FIT_TASKS else None
         assert given.checkpoint == (given.dir / expected if expected else tmp_path / "ckpt")
         if task in STEP_FIT_TASKS:
+            given.demonstrations_force_max = lambda: 1.0
             assert f"--policy.path={tmp_path / 'ckpt'}" in given.step_fit_args()
             assert given.recipe("step_fit")["sampling"] == EVAL_SAMPLING.get(task, {})
 

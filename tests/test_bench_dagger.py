@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_ragdiff.bench.tasks import BUDGETS, PUSHT, STEP_FIT_TASKS
+from lerobot_ragdiff.bench.tasks import BUDGETS, PUSHT
 
 
 @pytest.mark.slow
@@ -66,8 +66,9 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     assert [k for k in load_file(normaliser) if k.startswith("observation.state.")]
     args = pipeline.step_fit_args()
     assert "--policy.path=" + str(restarted) in args
-    # h_phi's forces are capped at the task's own cap, not at statistics the aggregate's spikes set
-    assert f"--rollout_force_cap={STEP_FIT_TASKS[PUSHT]['rollout_force_cap']}" in args
+    # h_phi's forces are capped at the demonstrations' highest, not at the aggregate's (rollouts' spikes)
+    force_max = float(demos.meta.stats["observation.force"]["max"].max())
+    assert f"--rollout_force_cap={force_max}" in args and pipeline.demonstrations_force_max() == force_max
     # A rerun recomputes nothing; a step killed halfway runs again from scratch.
     weights = folder / CHECKPOINT / "model.safetensors"
     stamp = weights.stat().st_mtime_ns

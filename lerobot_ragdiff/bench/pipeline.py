@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..modeling_ragdiff import OBS_FORCE
 from ..recording import ANNOTATION_EXECUTED, EPISODE_LOG, write_merged_log
 from .tasks import (DAGGER_RECORDERS, DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED,
                     STEP_FIT_TASKS, TASK_GUIDANCE, Budget, dagger_seed, env_flags, eval_sampling, make_env_config,
@@ -360,12 +361,26 @@ class TaskPipeline:
     def step_fit_args(self) -> list[str]:
         """The `lerobot-ragdiff-fit-force --rollouts` command of the step_fit stage."""
         b = self.budget
-        flags = STEP_FIT_TASKS[self.task]
+        flags = dict(STEP_FIT_TASKS[self.task])
+        if flags.get("rollout_force_cap") == "demos":
+            flags["rollout_force_cap"] = self.demonstrations_force_max()
         return [str(BIN / "lerobot-ragdiff-fit-force"), f"--policy.path={self._trained_checkpoint}",
                 f"--rollouts={b.step_fit_rollouts}", f"--env.task={self.task}", f"--rollout_seed={STEP_FIT_SEED}",
                 *(f"--{flag}={value}" for flag, value in flags.items()),
                 f"--output_dir={self.dir / STEP_FITTED}", f"--steps={b.step_fit_steps}", "--batch_size=256",
                 f"--seed={self.seed}"]
+
+    def demonstrations_force_max(self) -> float:
+        """The highest force of the demonstrations (their LeRobot statistics), where h_phi's rollout forces
+        are capped. `lerobot-ragdiff-fit-force`'s own "demos" reads the checkpoint's statistics, which for
+        a DAgger base (or one given) hold its rollouts' spikes too: run AK's, 2.9 million against the
+        demonstrations' 160,328, so nothing was capped."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        stats = LeRobotDatasetMetadata(self.repo_id, root=self.dataset_root).stats
+        if not stats or OBS_FORCE not in stats:
+            raise ValueError(f"{self.dataset_root} has no `{OBS_FORCE}` statistics to cap h_phi's rollout forces at")
+        return float(np.max(stats[OBS_FORCE]["max"]))
 
     def _step_fit(self) -> None:
         if self.fits_step_force:

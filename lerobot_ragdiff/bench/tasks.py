@@ -68,22 +68,19 @@ FORCE_FIT_TASKS = ("ShelfCleaning-v0",)
 # predicted the policy's executed actions with R 0.05 in contact; on 80 rollouts, 0.74 (docs, run T).
 # Each entry holds the task's `lerobot-ragdiff-fit-force` flags: `rollout_noise`, the std of the jitter
 # on the rollouts' executed positions in action units (metres of the caregiving TCP, pixels of the
-# PushT agent), and `rollout_force_cap` (the force h_phi's targets are capped at; the CLI's own "demos"
-# reads the checkpoint's statistics, which for a DAgger base hold its rollouts' spikes). PushT's
-# rollouts hit force spikes far above anything the
+# PushT agent), and `rollout_force_cap` ("demos": the demonstrations' highest force, TaskPipeline.
+# demonstrations_force_max). PushT's rollouts hit force spikes far above anything the
 # demonstrations hold (8.6 % of the steps above their maximum, 20,883, up to 4.4 million, where users'
 # limits are 4,000-12,000): fitted on them h_phi's error (normalised force) fell only from 569 to 198,
-# with the forces capped at the demonstrations' maximum from 0.85 to 0.14 (docs). PushT's h_phi reads
-# the agent in the T's frame (its 8 keypoints) and its last displacement, and is fitted on forces capped
-# at twice the highest limit users state (12,000): on 40 held-out rollouts of run AJ's base its
-# correlation with the measured force (both capped at 24,000) was 0.16 on the raw inputs capped at the
-# demonstrations' maximum (160,328), 0.39 capped at 24,000, 0.74 in the T's frame and 0.78 with the
-# displacement too; it flagged (at 0.7 of 4,000) 87 % of the steps over 4,000 and 5 % of those under
-# 2,000, against 32 % and 19 % before (run AM, docs).
-STEP_FIT_TASKS: dict[str, dict[str, float | str | bool | list[int]]] = {
+# with the forces capped at the demonstrations' maximum from 0.85 to 0.14 (docs). An h_phi reading the
+# agent in the T's frame and its last displacement (`--step_force_frame_dims`, `--step_force_motion`),
+# capped at 24,000, predicts PushT's force far better (run AM, 40 held-out rollouts: correlation 0.77
+# against 0.16; 88 % of the steps over 4,000 flagged at 0.7 of it, against 32 %), but with PushT's
+# guidance settings (chosen on this h_phi) RAG-Diff covered 0.136 +- 0.032 less than DP on 100
+# validation episodes; PushT keeps this h_phi until its guidance is chosen again for that one (docs).
+STEP_FIT_TASKS: dict[str, dict[str, float | str]] = {
     "BedBathing-v0": {"rollout_noise": 0.004},
-    PUSHT: {"rollout_noise": 3.0, "rollout_force_cap": 24_000.0, "step_force_motion": "true",
-            "step_force_frame_dims": ",".join(str(i) for i in range(16))},
+    PUSHT: {"rollout_noise": 3.0, "rollout_force_cap": "demos"},
 }
 STEP_FIT_SEED = 8000
 # Tasks whose expert can label states another controller drives (`make_expert(relabel=True)`), so the
