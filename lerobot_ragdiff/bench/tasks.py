@@ -76,8 +76,9 @@ FORCE_FIT_TASKS = ("ShelfCleaning-v0",)
 # agent in the T's frame and its last displacement (`--step_force_frame_dims`, `--step_force_motion`),
 # capped at 24,000, predicts PushT's force far better (run AM, 40 held-out rollouts: correlation 0.77
 # against 0.16; 88 % of the steps over 4,000 flagged at 0.7 of it, against 32 %), but with PushT's
-# guidance settings (chosen on this h_phi) RAG-Diff covered 0.136 +- 0.032 less than DP on 100
-# validation episodes; PushT keeps this h_phi until its guidance is chosen again for that one (docs).
+# guidance settings, chosen with the h_phi this entry fits, RAG-Diff on it covered 0.136 +- 0.032 less
+# than DP on 100 validation episodes; PushT keeps this entry until its guidance is chosen again for
+# the new inputs (docs).
 STEP_FIT_TASKS: dict[str, dict[str, float | str]] = {
     "BedBathing-v0": {"rollout_noise": 0.004},
     PUSHT: {"rollout_noise": 3.0, "rollout_force_cap": "demos"},
