@@ -42,9 +42,11 @@ def load_columns(root: Path, keys: tuple[str, ...] = (OBS_STATE, OBS_ENV_STATE, 
             for k in keys if k in data.column_names}
 
 
-def _frames(policy: RagDiffPolicy, columns: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """Normalised (state, environment state, force) per frame, checked against the policy's features."""
-    needed = [OBS_STATE, OBS_FORCE] + ([OBS_ENV_STATE] if policy.config.env_state_feature else [])
+def _frames(policy: RagDiffPolicy, columns: dict[str, np.ndarray],
+            keys: list[str] | None = None) -> dict[str, torch.Tensor]:
+    """Normalised (state, environment state, force) per frame, or only `keys` of them, checked against
+    the policy's features."""
+    needed = keys or [OBS_STATE, OBS_FORCE] + ([OBS_ENV_STATE] if policy.config.env_state_feature else [])
     out = {}
     for key in needed:
         if key not in columns:
@@ -213,7 +215,7 @@ def _step_force_state_of_pairs(policy: RagDiffPolicy, pairs: dict, frames: dict[
     if policy.config.step_force_motion:
         if PREVIOUS_STATE not in pairs:
             raise ValueError(_NO_PREVIOUS_STATE)
-        previous = _frames(policy, {**pairs, OBS_STATE: pairs[PREVIOUS_STATE]})[OBS_STATE]
+        previous = _frames(policy, {OBS_STATE: pairs[PREVIOUS_STATE]}, keys=[OBS_STATE])[OBS_STATE]
         window[OBS_STATE] = torch.stack([previous, frames[OBS_STATE]], dim=1)
     return policy._step_force_state(window)
 

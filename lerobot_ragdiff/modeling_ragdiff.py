@@ -342,13 +342,13 @@ class RagDiffPolicy(PreTrainedPolicy):
 
         robot = state[..., :n_state]
         tool = tool_position(robot)
-        offset = action[..., commanded] - self._in_action_units(tool, action)
-        inputs = [offset / StepForceModel.OFFSET_SCALE]
+        tool_commanded = self._in_action_units(tool, action)
+        inputs = [(action[..., commanded] - tool_commanded) / StepForceModel.OFFSET_SCALE]
         if cfg.step_force_motion:
             before = robot.clone()
             before[..., dims] = state[..., n_feat:]
             displacement = tool - tool_position(before)
-            inputs.append((self._in_action_units(tool, action) - self._in_action_units(tool_position(before), action))
+            inputs.append((tool_commanded - self._in_action_units(tool_position(before), action))
                           / StepForceModel.OFFSET_SCALE)
         if cfg.step_force_frame_dims:
             env = self.stats.unnormalize(state[..., n_state:n_feat], OBS_ENV_STATE)
