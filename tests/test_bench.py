@@ -12,6 +12,7 @@ import torch
 from conftest import VENV_BIN, run_cli, tiny_dataset_policy_config, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
+from lerobot_ragdiff.bench.software import software_versions
 from lerobot_ragdiff.bench.report import (markdown_tables, paired_difference, plot_language, plot_q2, summarise,
                                           write_report)
 from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_SAMPLING, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT,
@@ -267,10 +268,26 @@ def test_cell_store_is_atomic_and_reports_corrupt_cells(tmp_path):
     path = store.save(cell)
     assert store.has("Serving-v0", "q1", "dp") and not store.has("Serving-v0", "q1", "ragdiff")
     assert [p.name for p in path.parent.iterdir()] == ["q1__dp.json"]  # no temp file left behind
-    assert store.cells() == [cell]
+    assert store.cells() == [cell | {"software": software_versions()}]
+    assert software_versions()["packages"]["torch"] == torch.__version__.split("+")[0]
     path.write_text("{not json")
     with pytest.raises(ValueError, match="corrupt"):
         store.cells()
+
+
+def test_the_report_says_what_software_computed_each_cell(tmp_path):
+    store = CellStore(tmp_path)
+    old = {"task": "Serving-v0", "protocol": "q1", "mode": "dp", "episodes": [_episode(True, 0, 0)]}
+    other = software_versions() | {"packages": software_versions()["packages"] | {"mujoco": "3.2.0"}}
+    (store.path("Serving-v0", "q1", "dp").parent).mkdir(parents=True)
+    store.path("Serving-v0", "q1", "dp").write_text(json.dumps(old))  # a cell saved before the record
+    store.save(old | {"mode": "value"})
+    store.save(old | {"mode": "ragdiff", "software": other})  # kept, not replaced by this process's
+    table = markdown_tables(store.cells(), BUDGETS["smoke"])
+    section = table.split("## Software")[1]
+    assert f"1 cell(s): Python {software_versions()['python']}" in section and "mujoco 3.2.0" in section
+    assert "1 cell(s) record no software" in section
+    assert f"torch {torch.__version__.split('+')[0]}" in section
 
 
 def test_a_cell_is_done_only_with_the_settings_it_was_computed_with(tmp_path):
@@ -428,6 +445,7 @@ def test_bench_smoke_end_to_end_and_resumable(tmp_path):
     results = json.loads((out / "results.json").read_text())
     cells = {(c["task"], c["protocol"], c["mode"]): c for c in results["cells"]}
     assert len(cells) == 2 * 2 * 3  # Handover: q1 + q2; DrinkFetching: q1 + language; three modes each
+    assert results["software"] == software_versions() and all(c["software"] == results["software"] for c in cells.values())
     q2 = cells[("MedicineHandover-v0", "q2", "ragdiff")]
     assert sorted(e["trial"] for e in q2["episodes"]) == [1, 2, 3]
     assert all(e["new_limit"] == pytest.approx(0.5 * e["old_limit"]) for e in q2["episodes"])

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .protocols import cell_size
+from .software import software_versions
 from .tasks import MEMORY_MODES, Budget, eval_overrides, task_slug
 
 # The guidance-scale sweep: one scale varies, the other stays at the checkpoint's default.
@@ -89,6 +90,9 @@ class CellStore:
             return False  # a corrupt cell is computed again, and overwritten atomically
 
     def save(self, cell: dict) -> Path:
+        """Write `cell`, with the software of this process unless it records its own (a cell is saved by
+        the process that computed it)."""
+        cell = {**cell, "software": cell.get("software") or software_versions()}
         path = self.path(cell["task"], cell["protocol"], cell["mode"])
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")

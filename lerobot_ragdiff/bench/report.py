@@ -11,6 +11,7 @@ import numpy as np
 
 from .cells import CellStore
 from .protocols import Q1_SEED, TRIALS, _episode_length, make_runner, user_preference
+from .software import software_lines, software_versions
 from .tasks import ABLATION_MODES, BASELINE_MODES, MODES, PUSHT, TASKS, Budget, make_env_config, task_slug
 
 LABELS = {"dp": "DP", "cg": "CG-DP", "sr": "SR", "iatten": "I-Atten", "value": "V-DP", "ragdiff": "RAG-Diff",
@@ -241,6 +242,7 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
     checks = target_checks(cells, budget.base_success)
     if checks:
         lines += ["", "## Targets", "", *checks]
+    lines += ["", "## Software", "", *software_lines(cells)]
     return "\n".join(lines).lstrip("\n") + "\n"  # a run without Q1 cells starts at its next section
 
 
@@ -412,7 +414,7 @@ def write_report(store: CellStore, out: Path, budget: Budget) -> list[Path]:
     cells = store.cells()
     if not cells:
         raise ValueError(f"No finished benchmark cells under {out}")
-    results = {"budget": budget.name, "written": time.strftime("%Y-%m-%d %H:%M:%S"),
+    results = {"budget": budget.name, "written": time.strftime("%Y-%m-%d %H:%M:%S"), "software": software_versions(),
                "cells": [c | {"summary": summarise(c)} for c in cells]}
     written = [out / "results.json", out / "table.md"]
     written[0].write_text(json.dumps(results, default=float))
