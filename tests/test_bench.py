@@ -12,9 +12,9 @@ import torch
 from conftest import VENV_BIN, run_cli, tiny_dataset_policy_config, tiny_env_state_policy
 from lerobot_ragdiff.bench.cells import CellStore
 from lerobot_ragdiff.bench.protocols import violation_after
-from lerobot_ragdiff.bench.software import software_versions
 from lerobot_ragdiff.bench.report import (markdown_tables, paired_difference, plot_language, plot_q2, summarise,
                                           write_report)
+from lerobot_ragdiff.bench.software import software_versions
 from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_SAMPLING, GUIDANCE_SCALES, POLICY_FLAGS, PUSHT,
                                          TASK_GUIDANCE, TASK_POLICY_FLAGS, TASKS, eval_overrides, parse_modes,
                                          parse_tasks, policy_flags)

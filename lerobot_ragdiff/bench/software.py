@@ -4,6 +4,7 @@ another machine, says what produced it."""
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 import platform
@@ -15,9 +16,14 @@ PACKAGES = ("torch", "lerobot", "diffusers", "transformers", "mujoco", "pymunk",
             "faiss-cpu", "lerobot_policy_ragdiff")
 
 
-@functools.lru_cache(maxsize=1)
 def software_versions() -> dict:
-    """{"python": ..., "machine": ..., "cpus": ..., "packages": {name: version or None}} of this process."""
+    """{"python": ..., "machine": ..., "cpus": ..., "packages": {name: version or None}} of this process
+    (a copy: a caller may change it)."""
+    return copy.deepcopy(_software_versions())
+
+
+@functools.lru_cache(maxsize=1)
+def _software_versions() -> dict:
     packages = {}
     for name in PACKAGES:
         try:
