@@ -347,9 +347,9 @@ class RagDiffPolicy(PreTrainedPolicy):
         if cfg.step_force_motion:
             before = robot.clone()
             before[..., dims] = state[..., n_feat:]
-            displacement = tool - tool_position(before)
-            inputs.append((tool_commanded - self._in_action_units(tool_position(before), action))
-                          / StepForceModel.OFFSET_SCALE)
+            tool_before = tool_position(before)
+            displacement = tool - tool_before
+            inputs.append((tool_commanded - self._in_action_units(tool_before, action)) / StepForceModel.OFFSET_SCALE)
         if cfg.step_force_frame_dims:
             env = self.stats.unnormalize(state[..., n_state:n_feat], OBS_ENV_STATE)
             points = env[..., list(cfg.step_force_frame_dims)].unflatten(-1, (-1, 2))
