@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import lerobot_policy_ragdiff  # noqa: E402,F401  (registers the policy type)
+from lerobot_ragdiff.figures import pyplot, save_figure  # noqa: E402
 from lerobot_ragdiff.force_fit import load_columns  # noqa: E402
 from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy  # noqa: E402
 
@@ -94,10 +95,7 @@ def main() -> None:
               f"{r['mae_free']:.2f} N; dF/d(commanded height) in contact, median {r['slope']:.3f} N/mm "
               f"(p10 {r['slope_p10_p90'][0]:.3f}, p90 {r['slope_p10_p90'][1]:.3f})")
     if args.plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = pyplot()
 
         fig, axes = plt.subplots(1, len(results), figsize=(4.2 * len(results), 4), squeeze=False)
         top = max(np.percentile(r["measured"], 99.5) for r in results)
@@ -107,10 +105,7 @@ def main() -> None:
             ax.set(xlabel="measured force after the step [N]", ylabel="g_phi's prediction [N]",
                    title=f"{r['name']}\nR {r['R']:.2f} (contact {r['R_contact']:.2f}), "
                          f"slope {r['slope']:.3f} N/mm")
-        fig.tight_layout()
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.plot, dpi=110)
-        print(f"wrote {args.plot}")
+        print(f"wrote {save_figure(fig, args.plot)}")
 
 
 if __name__ == "__main__":

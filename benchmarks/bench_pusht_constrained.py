@@ -30,6 +30,8 @@ import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 import gym_pusht_constrained  # noqa: F401
 from gym_pusht_constrained import ENV_ID, make_expert
 
+from lerobot_ragdiff.figures import pyplot, save_figure
+
 PLAIN_ID = "gym_pusht/PushT-v0"
 
 
@@ -82,10 +84,7 @@ def run_expert(env_kwargs: dict, careful: bool, episodes: int, seed0: int, desc:
 
 def render_picture(path: Path) -> None:
     """The env with a circle and a rotated box to avoid, and the careful / careless expert's agent paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     regions = [{"shape": "circle", "center": [240.0, 465.0], "radius": 32.0},
                {"shape": "box", "center": [400.0, 150.0], "half_extents": [45.0, 22.0], "angle": 0.6}]
@@ -111,17 +110,11 @@ def render_picture(path: Path) -> None:
                      f"region viol. {info['afford_violation_rate']:.2f} (threshold 6000)", fontsize=9)
         ax.set_axis_off()
     axes[0].legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def bar_chart(results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
     for ax, metric in zip(axes, ("is_success", "force_violation_rate", "afford_violation_rate"), strict=True):
@@ -133,9 +126,7 @@ def bar_chart(results: dict, path: Path) -> None:
         ax.set_xticks(range(len(names)), [n.replace(" ", "\n", 1) for n in names], fontsize=7)
         ax.set_title(metric, fontsize=9)
         ax.set_ylim(0, 1.05)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main():

@@ -29,6 +29,7 @@ import torch  # noqa: E402
 import lerobot_policy_ragdiff  # noqa: E402,F401  (registers the policy type)
 from lerobot_ragdiff.bench.tasks import eval_sampling, make_env_config, parse_tasks  # noqa: E402
 from lerobot_ragdiff.env_factory import make_env  # noqa: E402
+from lerobot_ragdiff.figures import pyplot, save_figure  # noqa: E402
 from lerobot_ragdiff.evaluation import PolicyRunner  # noqa: E402
 from lerobot_ragdiff.force_fit import collect_step_pairs, step_force_predictions  # noqa: E402
 from lerobot_ragdiff.modeling_ragdiff import OBS_FORCE, RagDiffPolicy  # noqa: E402
@@ -79,10 +80,7 @@ def main() -> None:
         print(f"{checkpoint}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores(predicted, measured, limits,
                                                                               args.fraction, args.cap).items()))
     if args.plot is not None:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = pyplot()
 
         fig, axes = plt.subplots(1, len(checkpoints), figsize=(4.2 * len(checkpoints), 4), squeeze=False,
                                  sharey=True)
@@ -97,10 +95,7 @@ def main() -> None:
         axes[0, 0].set_ylabel("h_phi's prediction")
         fig.suptitle(f"{task}: h_phi on {args.episodes} dp rollouts (red: limits; orange: {args.fraction:g} of them)",
                      fontsize=9)
-        fig.tight_layout()
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.plot, dpi=110)
-        print(f"wrote {args.plot}")
+        print(f"wrote {save_figure(fig, args.plot)}")
 
 
 if __name__ == "__main__":

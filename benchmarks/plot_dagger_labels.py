@@ -21,6 +21,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
+from lerobot_ragdiff.figures import pyplot, save_figure  # noqa: E402
 from lerobot_ragdiff.recording import ANNOTATION_EXECUTED  # noqa: E402
 
 GOAL_POSE = (256.0, 256.0, np.pi / 4)  # gym_pusht's fixed goal
@@ -63,11 +64,9 @@ def summary(arrays: dict[str, np.ndarray]) -> str:
 
 
 def plot(arrays: dict[str, np.ndarray], episodes: list[int], every: int, output: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
+
+    plt = pyplot()
 
     goal = _goal_keypoints()
     fig, axes = plt.subplots(1, len(episodes), figsize=(4.2 * len(episodes), 4.4), squeeze=False)
@@ -93,10 +92,7 @@ def plot(arrays: dict[str, np.ndarray], episodes: list[int], every: int, output:
     fig.suptitle("DAgger: the policy's path (time: purple to yellow), its executed target (grey) and the "
                  "expert's label (red);\nthe T at the first (dotted) and last frame, the goal in green",
                  fontsize=9)
-    fig.tight_layout()
-    output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, dpi=110)
-    print(f"wrote {output}")
+    print(f"wrote {save_figure(fig, output)}")
 
 
 def main() -> None:

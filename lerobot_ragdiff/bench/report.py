@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..figures import pyplot, save_figure
 from .cells import CellStore
 from .protocols import Q1_SEED, TRIALS, _episode_length, make_runner, user_preference
 from .software import software_lines, software_versions
@@ -246,24 +247,8 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"  # a run without Q1 cells starts at its next section
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path, dpi: int = 100) -> None:
-    plt = _plt()
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-
-
 def plot_q1_bars(cells: list[dict], path: Path) -> bool:
-    plt = _plt()
+    plt = pyplot()
     q1 = {(c["task"], c["mode"]): summarise(c) for c in cells if c["protocol"] == "q1"}
     tasks = [t for t in TASKS if any(k[0] == t for k in q1)]
     if not tasks:  # e.g. a run of the language protocol only
@@ -279,12 +264,12 @@ def plot_q1_bars(cells: list[dict], path: Path) -> bool:
             ax.set_title(f"{task_slug(task)}: {metric.replace('_', ' ')}", fontsize=9)
             ax.tick_params(axis="x", rotation=40, labelsize=7)
     fig.suptitle("Q1, constant preferences: mean ± std over episodes (grey DP, orange baselines, green ours)")
-    _save(fig, path)
+    save_figure(fig, path, dpi=100)
     return True
 
 
 def _draw_regions(ax, regions) -> None:
-    plt = _plt()
+    plt = pyplot()
     for r in regions:
         if r.kind in ("circle", "sphere"):
             ax.add_patch(plt.Circle(r.center[:2], r.radius, color="r", alpha=0.25))
@@ -306,7 +291,7 @@ def plot_trajectories_and_forces(cells: list[dict], path: Path) -> bool:
     contact force against the user's threshold."""
     from ..env_factory import make_env
 
-    plt = _plt()
+    plt = pyplot()
     q1 = {(c["task"], c["mode"]): c for c in cells if c["protocol"] == "q1"}
     tasks = [t for t in TASKS if (t, "dp") in q1 and (t, "ragdiff") in q1]
     if not tasks:
@@ -335,12 +320,12 @@ def plot_trajectories_and_forces(cells: list[dict], path: Path) -> bool:
         ax_force.set_xlabel("step")
         ax_path.legend(fontsize=7)
         ax_force.legend(fontsize=7)
-    _save(fig, path, dpi=95)
+    save_figure(fig, path, dpi=95)
     return True
 
 
 def plot_q2(cells: list[dict], path: Path) -> bool:
-    plt = _plt()
+    plt = pyplot()
     q2 = {(c["task"], c["mode"]): summarise(c) for c in cells if c["protocol"] == "q2"}
     tasks = [t for t in TASKS if any(k[0] == t for k in q2)]
     if not tasks:
@@ -359,12 +344,12 @@ def plot_q2(cells: list[dict], path: Path) -> bool:
         ax.set_ylabel("compliance after the change\n(1 - force-violation rate)", fontsize=8)
     axes[0][0].legend(fontsize=7)
     fig.suptitle("Q2: the user halves their force limit; memory kept across trials")
-    _save(fig, path)
+    save_figure(fig, path, dpi=100)
     return True
 
 
 def plot_sensitivity(cells: list[dict], path: Path) -> bool:
-    plt = _plt()
+    plt = pyplot()
     sens = [c for c in cells if c["protocol"] == "sensitivity"]
     if not sens:
         return False
@@ -383,12 +368,12 @@ def plot_sensitivity(cells: list[dict], path: Path) -> bool:
         ax.set_xlabel(scale)
         ax.set_title(f"{task_slug(task)}, RAG-Diff, Q1: varying {scale} (mean ± standard error)", fontsize=9)
         ax.legend(fontsize=7)
-    _save(fig, path)
+    save_figure(fig, path, dpi=100)
     return True
 
 
 def plot_language(cells: list[dict], path: Path) -> bool:
-    plt = _plt()
+    plt = pyplot()
     lang_cells = [c for c in cells if c["protocol"] == "language"]
     if not lang_cells:
         return False
@@ -406,7 +391,7 @@ def plot_language(cells: list[dict], path: Path) -> bool:
     ax.set_ylim(0, 1.3)  # headroom: the legend sits above bars that reach 1
     ax.set_yticks(np.linspace(0, 1, 6))
     ax.legend(fontsize=8, loc="upper center", ncol=len(drinks))
-    _save(fig, path)
+    save_figure(fig, path, dpi=100)
     return True
 
 

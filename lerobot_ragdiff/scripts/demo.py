@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_ragdiff.bench.pipeline import StageError, run_logged
+from lerobot_ragdiff.figures import pyplot, save_figure
 
 ASSETS = Path(__file__).resolve().parents[1] / "demo_assets"
 BIN = Path(sys.executable).parent
@@ -138,10 +139,8 @@ def recall_demo(assets: Path, work: Path, seed: int, max_steps: int) -> dict:
 
 def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> None:
     import imageio.v2 as imageio
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from lerobot_ragdiff.env_factory import make_env
     from lerobot_ragdiff.evaluation import PolicyRunner, run_episode
@@ -155,9 +154,7 @@ def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> 
         ax.set_title(metric.replace("_", " "))
         ax.tick_params(axis="x", rotation=45)
     fig.suptitle("One frozen checkpoint, seven samplers (constrained PushT; mean ± std over episodes)")
-    fig.tight_layout()
-    fig.savefig(out / "modes.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "modes.png")
 
     env_cfg = _env_config(episode_length=max_steps)
     episodes = {}
@@ -186,9 +183,7 @@ def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> 
     axes[1].set_title("contact force per step"), axes[1].set_xlabel("step")
     for ax in axes:
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "trajectory_and_force.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "trajectory_and_force.png")
     frames = [np.concatenate([a, b], axis=1) for a, b in zip(
         episodes["dp"].frames, episodes["ragdiff"].frames + [episodes["ragdiff"].frames[-1]] * 1000)]
     imageio.mimsave(out / "dp_vs_ragdiff.gif", frames[::2], duration=0.1)
