@@ -81,10 +81,11 @@ def test_report_arithmetic_and_table_layout(tmp_path):
 
 
 def test_q2_and_language_verdicts_are_against_the_papers_baselines_with_the_ablations_beside():
-    def q2(mode, later):  # violation after the change in trials 2-3
+    def q2(mode, later, spread=0.0):  # violation after the change in trials 2-3; user 1's is `spread` higher
         return {"task": "BedBathing-v0", "protocol": "q2", "mode": mode,
-                "episodes": [_episode(True, 0, 0, trial=t, violation_after_change=v) for t, v in ((1, 0.9), (2, later), (3, later))]}
-    cells = [q2("dp", 0.6), q2("cg", 0.4), q2("sr", 0.5), q2("iatten", 0.1), q2("value", 0.3), q2("ragdiff", 0.2)]
+                "episodes": [_episode(True, 0, 0, seed=2000 + u, user=u, trial=t, violation_after_change=v)
+                             for u in (0, 1) for t, v in ((1, 0.9), (2, later + u * spread), (3, later + u * spread))]}
+    cells = [q2("dp", 0.6), q2("cg", 0.4), q2("sr", 0.5), q2("iatten", 0.1), q2("value", 0.3), q2("ragdiff", 0.2, 0.1)]
     cells += [{"task": "BedBathing-v0", "protocol": "q1", "mode": m, "episodes": [_episode(True, 0, 0)]}
               for m in ("dp", "ragdiff")]  # the targets are listed per task with Q1
     lang = [{"task": "DrinkFetching-v0", "protocol": "language", "mode": m,
@@ -92,8 +93,12 @@ def test_q2_and_language_verdicts_are_against_the_papers_baselines_with_the_abla
             for m, ok in (("dp", False), ("value", True), ("ragdiff", True))]
     table = markdown_tables(cells + lang, BUDGETS["full"])
     # I-Atten DP and V-DP are ablations (paper, Sec. V-B): shown, not counted as baselines
-    assert ("- BedBathing Q2 trials 2-3: violation after the change 0.20 vs best baseline CG-DP 0.40 (met); "
-            "best ablation I-Atten 0.10") in table
+    # ... and the verdict carries RAG-Diff's paired difference to that baseline over users: -0.2 and -0.1
+    assert ("- BedBathing Q2 trials 2-3: violation after the change 0.25 vs best baseline CG-DP 0.40 (met); "
+            "best ablation I-Atten 0.10. RAG-Diff minus CG-DP over the same 2 users, ± one standard error: "
+            "-0.15 ± 0.05\n") in table
+    one_user = [{**c, "episodes": [e for e in c["episodes"] if e.get("user") != 1]} for c in cells]
+    assert "over the same" not in markdown_tables(one_user, BUDGETS["full"]).split("## Targets")[1]  # not from one user
     assert "- DrinkFetching by language: RAG-Diff 1.00 vs best baseline 0.00; best ablation V-DP 1.00" in table
 
 

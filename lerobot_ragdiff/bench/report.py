@@ -84,6 +84,23 @@ def paired_difference(task: str, ours: dict, reference: dict, metric: str) -> tu
     return float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(diff.size)), int(diff.size)
 
 
+def paired_q2_difference(ours: dict, reference: dict) -> tuple[float, float, int] | None:
+    """Q2's trials 2-3 violation after the change, per user (mean of the two trials), of `ours` minus
+    `reference` over the users both ran, with one standard error and the number of users; None below two."""
+    def per_user(cell):
+        later: dict[int, list[float]] = {}
+        for e in cell["episodes"]:
+            if e["trial"] > 1:
+                later.setdefault(e["user"], []).append(float(e["violation_after_change"]))
+        return {user: np.mean(v) for user, v in later.items()}
+
+    a, b = per_user(ours), per_user(reference)
+    diff = np.array([a[u] - b[u] for u in sorted(a.keys() & b.keys())])
+    if diff.size < 2:
+        return None
+    return float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(diff.size)), int(diff.size)
+
+
 def _paired_note(task: str, ours: dict, dp: dict) -> str:
     figures = {name: paired_difference(task, ours, dp, metric) for metric, name in
                (("success", "success"), ("force_violation_rate", "force"), ("afford_violation_rate", "afford"))}
@@ -100,8 +117,8 @@ def target_checks(cells: list[dict], base_success: float | None = None) -> list[
     violation rates <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2
     trials 2-3; success by language where the baselines have no cue. Baselines are the paper's (DP,
     CG-DP, SR); the best ablation is shown beside, without a verdict. Each Q1 line ends with the
-    paired differences to DP and their standard errors, so that a verdict decided by one episode
-    reads as such."""
+    paired differences to DP and their standard errors, each Q2 line with the paired difference to the
+    best baseline over users, so that a verdict decided by one episode or user reads as such."""
     idx = _index(cells)
     lines = []
     for task in TASKS:
@@ -132,9 +149,12 @@ def target_checks(cells: list[dict], base_success: float | None = None) -> list[
             best = min(baselines, key=baselines.get) if baselines else None
             verdict = ("tie" if best is not None and later["ragdiff"] == baselines[best] else
                        "met" if best is not None and later["ragdiff"] < baselines[best] else "missed")
+            paired = paired_q2_difference(idx[(task, "q2", "ragdiff")], idx[(task, "q2", best)]) if best else None
             lines.append(f"- {task_slug(task)} Q2 trials 2-3: violation after the change {later['ragdiff']:.2f} vs "
                          f"best baseline {LABELS.get(best, '-')} {baselines.get(best, float('nan')):.2f} ({verdict})"
-                         + _best_ablation({m: v for m, v in later.items() if m in ABLATION_MODES}, min))
+                         + _best_ablation({m: v for m, v in later.items() if m in ABLATION_MODES}, min)
+                         + (f". RAG-Diff minus {LABELS[best]} over the same {paired[2]} users, ± one standard "
+                            f"error: {paired[0]:+.2f} ± {paired[1]:.2f}" if paired else ""))
     lang = {c["mode"]: summarise(c)["success"]["mean"] for c in cells if c["protocol"] == "language"}
     if "ragdiff" in lang:
         others = {m: v for m, v in lang.items() if m in BASELINE_MODES}

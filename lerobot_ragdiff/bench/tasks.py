@@ -351,8 +351,10 @@ BUDGETS = {
     # get 200 demos. Q1 has 50 episodes (20 before run Z): at 20 a success rate's standard error is up
     # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
     # not be told from one episode's luck (docs, run Z). Seeds 1000-1049 hold the earlier runs' 1000-1019.
+    # Q2 has 24 users (6 before run AO): with 6 a trials 2-3 rate's standard error was about 0.12 and a
+    # verdict turned on one or two users (ShelfCleaning, docs' run AN). Seeds 2000-2023 hold the earlier 2000-2005.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
-                   q1_episodes=50, q2_users=6, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
+                   q1_episodes=50, q2_users=24, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
                    force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
                    dagger_iterations=1, dagger_rollouts=160, task_restart_steps=((PUSHT, 24_000),),
                    task_demos=((PUSHT, 400), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),
