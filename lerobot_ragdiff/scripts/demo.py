@@ -140,10 +140,10 @@ def recall_demo(assets: Path, work: Path, seed: int, max_steps: int) -> dict:
 def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> None:
     import imageio.v2 as imageio
 
-    plt = pyplot()
-
     from lerobot_ragdiff.env_factory import make_env
     from lerobot_ragdiff.evaluation import PolicyRunner, run_episode
+
+    plt = pyplot()
 
     modes = list(results)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
