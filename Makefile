@@ -8,10 +8,13 @@ export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: venv test demo bench clean
 
-$(BIN)/.installed: pyproject.toml
+# The versions that computed the docs' figures; `make venv CONSTRAINTS=` takes the newest pyproject.toml allows.
+CONSTRAINTS ?= constraints.txt
+
+$(BIN)/.installed: pyproject.toml $(CONSTRAINTS)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q -e ".[test]" $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
 	@touch $@
 
 venv: $(BIN)/.installed
