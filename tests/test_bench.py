@@ -20,6 +20,7 @@ from lerobot_ragdiff.bench.tasks import (BUDGETS, EVAL_SAMPLING, GUIDANCE_SCALES
                                          parse_tasks, policy_flags)
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig
 from lerobot_ragdiff.evaluation import EpisodeResult
+from lerobot_ragdiff.figures import pyplot, save_figure
 from lerobot_ragdiff.preference_codecs import decode_caregiving
 from lerobot_ragdiff.preferences import Preference
 
@@ -148,6 +149,15 @@ def test_episode_records_keep_the_envs_recorded_flags_only():
     assert record["drink_lifted"] is True and "held" not in record
     result.info = {}
     assert "drink_lifted" not in episode_record(result)  # envs without the flag: no field
+
+
+def test_a_saved_figure_gets_its_folder_and_is_closed(tmp_path):
+    plt = pyplot()
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    path = save_figure(fig, tmp_path / "new" / "folder" / "line.png", dpi=50)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert fig.number not in plt.get_fignums()  # no figure left open across a benchmark's many plots
 
 
 def test_report_of_a_language_only_run_writes_only_its_own_plot(tmp_path):
