@@ -77,11 +77,7 @@ def paired_difference(task: str, ours: dict, reference: dict, metric: str) -> tu
     def per_seed(cell):
         return {e["seed"]: success_of(task, e) if metric == "success" else float(e[metric]) for e in cell["episodes"]}
 
-    a, b = per_seed(ours), per_seed(reference)
-    diff = np.array([a[seed] - b[seed] for seed in sorted(a.keys() & b.keys())])
-    if diff.size < 2:
-        return None
-    return float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(diff.size)), int(diff.size)
+    return _paired(per_seed(ours), per_seed(reference))
 
 
 def paired_q2_difference(ours: dict, reference: dict) -> tuple[float, float, int] | None:
@@ -94,8 +90,12 @@ def paired_q2_difference(ours: dict, reference: dict) -> tuple[float, float, int
                 later.setdefault(e["user"], []).append(float(e["violation_after_change"]))
         return {user: np.mean(v) for user, v in later.items()}
 
-    a, b = per_user(ours), per_user(reference)
-    diff = np.array([a[u] - b[u] for u in sorted(a.keys() & b.keys())])
+    return _paired(per_user(ours), per_user(reference))
+
+
+def _paired(a: dict, b: dict) -> tuple[float, float, int] | None:
+    """Mean of a[k] - b[k] over the keys both have, its standard error and the pairs; None below two."""
+    diff = np.array([a[k] - b[k] for k in sorted(a.keys() & b.keys())])
     if diff.size < 2:
         return None
     return float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(diff.size)), int(diff.size)
