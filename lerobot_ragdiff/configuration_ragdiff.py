@@ -84,7 +84,7 @@ class GuidanceConfig:
         replan_on_force: False (default): a chunk's actions run open-loop. True: in the value-guided
             modes a chunk is replanned at the step the measured `observation.force` exceeds the force
             limit that guided it, rather than pressing on with actions planned before the excess.
-            g_phi's error bounds how well a plan keeps the limit (docs/benchmarks.md, run R); this
+            g_phi's error bounds how well a plan keeps the limit (docs/benchmark_runs.md, run R); this
             acts on what is measured. On BedBathing's validation episodes RAG-Diff's force rate fell
             from 0.27 to 0.22 at the same success (run S, docs).
         replan_on_predicted_force: False (default). True: the value-guided modes also replan at the

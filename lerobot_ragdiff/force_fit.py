@@ -4,7 +4,7 @@ or the step force model h_phi on rollouts of the policy itself.
 Beside the denoiser, g_phi gets one update per training step, on the frames of one training batch. On
 ShelfCleaning's demonstrations that leaves its slope in the commanded height at 0.20 N/mm after
 2,000 steps, where the sponge is a 0.5 N/mm spring; 20,000 updates of the head alone reach 0.48
-(docs/benchmarks.md, run Q). The slope matters to the guardrail: its projection moves an action by
+(docs/benchmark_runs.md, run Q). The slope matters to the guardrail: its projection moves an action by
 the predicted excess over g_phi's gradient, so a flat g_phi moves it too far. Only the force head's
 parameters change; the denoiser, the CG classifier and what PrefMem keys were built from do not.
 
