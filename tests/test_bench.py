@@ -37,6 +37,7 @@ def test_task_and_mode_names_are_checked():
 @pytest.mark.parametrize("flag, message", [
     ("--budget=huge", "budget"), ("--tasks=Cooking", "Cooking"), ("--protocols=q3", "q3"),
     ("--checkpoint=/nonexistent", "one task"), ("--tasks=Serving --checkpoint=/nonexistent", "does not exist"),
+    ("--workers=0", "workers"),
 ])
 def test_bench_cli_rejects_bad_flags(flag, message, tmp_path, monkeypatch):
     # In-process (the console script's `main`), so the five cases pay LeRobot's import time once.
@@ -49,6 +50,37 @@ def test_bench_cli_rejects_bad_flags(flag, message, tmp_path, monkeypatch):
     assert error.startswith("lerobot-ragdiff-bench: error: ") and message in error
     assert "\n" not in error and "instantiate" not in error  # one line: the check's words, not draccus's wrapper
     assert not any(tmp_path.iterdir())  # nothing was started
+
+
+class _Bar:
+    def __init__(self):
+        self.n = 0
+
+    def update(self, n=1):
+        self.n += n
+
+
+def test_parallel_cells_are_saved_as_they_finish_and_a_failure_loses_none_of_the_running_ones():
+    from parallel_jobs import episodes, failing
+
+    from lerobot_ragdiff.bench.parallel import run_parallel
+
+    # (Every cell succeeding is the end-to-end smoke run's case, with --workers=2.)
+    pulled, saved, bar = [], [], _Bar()
+
+    def jobs():
+        for job in ((episodes, (2,)), (episodes, (3,)), (failing, ()), (episodes, (5,)), (episodes, (7,))):
+            pulled.append(job)
+            yield job
+
+    with pytest.raises(RuntimeError, match="cell failed"):
+        run_parallel(jobs(), 2, saved.append, bar)
+    # Both jobs started before the failure are saved; at most the one started beside it follows, and none
+    # after. Every episode of a saved job reached the parent's bar.
+    assert {2, 3} <= set(saved) <= {2, 3, 5} and bar.n == sum(saved)
+    assert (episodes, (7,)) not in pulled
+    with pytest.raises(ValueError, match="workers"):
+        run_parallel([], 0, saved.append)
 
 
 def _episode(success, force, afford, max_progress=0.0, **extra):
@@ -452,7 +484,7 @@ def test_bench_smoke_end_to_end_and_resumable(tmp_path):
     out = tmp_path / "bench"
     args = [str(VENV_BIN / "lerobot-ragdiff-bench"), "--budget=smoke", "--tasks=MedicineHandover,DrinkFetching",
             "--modes=dp,value,ragdiff", f"--output_dir={out}"]
-    proc = run_cli(args, cwd=tmp_path, timeout=900)
+    proc = run_cli([*args, "--workers=2"], cwd=tmp_path, timeout=900)  # the reruns below are serial
     assert "## Q1: constant preferences" in proc.stdout
     for name in ("results.json", "table.md", "q1_bars.png", "trajectories_forces.png", "q2_compliance.png",
                  "language.png", "videos/MedicineHandover_dp_vs_ragdiff.gif", "videos/DrinkFetching_dp_vs_ragdiff.gif"):

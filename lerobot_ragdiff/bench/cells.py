@@ -91,7 +91,7 @@ class CellStore:
 
     def save(self, cell: dict) -> Path:
         """Write `cell`, with the software of this process unless it records its own (a cell is saved by
-        the process that computed it)."""
+        the process that computed it, or by the one whose `--workers` did: the same interpreter and packages)."""
         cell = {**cell, "software": cell.get("software") or software_versions()}
         path = self.path(cell["task"], cell["protocol"], cell["mode"])
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,7 @@ plots and a ragdiff-vs-dp GIF per task into ``--output_dir``.
 Examples::
 
     lerobot-ragdiff-bench --budget=smoke                  # ~10 min on 2 CPU cores: checks the pipeline
-    lerobot-ragdiff-bench --budget=full                   # the docs' table (hours)
+    lerobot-ragdiff-bench --budget=full --workers=2       # the docs' table (hours), two cells at a time
     lerobot-ragdiff-bench --budget=full --tasks=BedBathing,Serving --modes=dp,ragdiff
     lerobot-ragdiff-bench --budget=full --tasks=BedBathing --checkpoint=outputs/train/.../pretrained_model
     lerobot-ragdiff-bench --budget=full --report_only=true   # re-draw table and plots from finished cells
@@ -62,6 +62,9 @@ class BenchConfig:
     report_only: bool = False
     # Render a ragdiff-vs-dp GIF per task (MuJoCo/pygame rendering).
     videos: bool = True
+    # Evaluate this many cells side by side, one process each (a cell takes about one core: 2 on a
+    # 2-core machine). The stages before them run one at a time.
+    workers: int = 1
     seed: int = 0
 
     def __post_init__(self):
@@ -83,6 +86,8 @@ class BenchConfig:
             path = getattr(self, name)
             if path and not Path(path).exists():
                 raise ValueError(f"`{name}` {path} does not exist.")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"`workers` must be a positive integer. Got {self.workers!r}.")
         if self.sensitivity_task:
             self.sensitivity_task = parse_tasks(self.sensitivity_task)[0]
         self.out = Path(self.output_dir or f"outputs/bench/{self.budget}")
@@ -94,6 +99,7 @@ def run(cfg: BenchConfig) -> Path:
 
     from lerobot_ragdiff.bench import report
     from lerobot_ragdiff.bench.cells import CellStore, cell_settings, sensitivity_cells
+    from lerobot_ragdiff.bench.parallel import run_parallel
     from lerobot_ragdiff.bench.pipeline import TaskPipeline
     from lerobot_ragdiff.bench.protocols import cell_size, protocols_for, run_cell
     from lerobot_ragdiff.bench.tasks import BUDGETS
@@ -131,22 +137,33 @@ def run(cfg: BenchConfig) -> Path:
                   + ", ".join(str(path) for path in stale))
         total = sum(cell_size(t, p, budget) for t, p, _ in todo) + len(sweep) * budget.q1_episodes
         with tqdm(total=total, desc="Evaluating cells", unit="ep") as bar:
-            # Each cell is checked again just before it runs: a parallel run (e.g. over other tasks, with
-            # the same sensitivity task) may have finished it meanwhile.
-            for task, protocol, mode in todo:
-                if store.has(task, protocol, mode, settings[task, protocol, mode]):
-                    bar.update(cell_size(task, protocol, budget))
-                    continue
-                bar.set_postfix_str(f"{task} {protocol} {mode}")
-                pipeline = pipelines[task]
-                store.save(run_cell(task, protocol, mode, pipeline.checkpoint, pipeline.memory_root, budget, bar))
-            for cell in sweep:
-                if store.has(cell.task, "sensitivity", cell.name,
-                             cell.settings(sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget)):
-                    bar.update(budget.q1_episodes)
-                    continue
-                bar.set_postfix_str(f"sensitivity {cell.name}")
-                store.save(cell.run(sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget, bar))
+
+            def pending():
+                """(fn, args, label) of each cell still to compute. Each is checked again just before it
+                starts: a parallel run (e.g. over other tasks, with the same sensitivity task) may have
+                finished it meanwhile."""
+                for task, protocol, mode in todo:
+                    if store.has(task, protocol, mode, settings[task, protocol, mode]):
+                        bar.update(cell_size(task, protocol, budget))
+                        continue
+                    pipeline = pipelines[task]
+                    yield (run_cell, (task, protocol, mode, pipeline.checkpoint, pipeline.memory_root, budget),
+                           f"{task} {protocol} {mode}")
+                for cell in sweep:
+                    if store.has(cell.task, "sensitivity", cell.name,
+                                 cell.settings(sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget)):
+                        bar.update(budget.q1_episodes)
+                        continue
+                    yield (cell.run, (sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget),
+                           f"sensitivity {cell.name}")
+
+            if cfg.workers == 1:
+                for fn, args, label in pending():
+                    bar.set_postfix_str(label)
+                    store.save(fn(*args, progress=bar))
+            else:
+                bar.set_postfix_str(f"{cfg.workers} workers")
+                run_parallel(((fn, args) for fn, args, _ in pending()), cfg.workers, store.save, bar)
         if cfg.videos:
             for task in cfg.task_list:
                 report.render_video(task, pipelines[task].checkpoint, pipelines[task].memory_root, budget,
