@@ -10,11 +10,17 @@ from pathlib import Path
 
 import psutil
 import pytest
+import torch
 
 from lerobot_ragdiff.smoke_data import record_gym_pusht
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# `make test` runs two pytest workers on two cores: a second torch (OpenMP) thread per worker or per CLI
+# it launches only oversubscribes them, and spinning threads then stall (beside a training, an h_phi fit
+# ran 10 times slower on two threads than on one). The tests that check thread settings set their own.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
 
 VENV_BIN = Path(sys.executable).parent
 # LeRobot 0.7's `lerobot-eval` renders videos from an RGB observation unless it records the rollouts as a
