@@ -40,7 +40,7 @@ def test_task_and_mode_names_are_checked():
     ("--workers=0", "workers"),
 ])
 def test_bench_cli_rejects_bad_flags(flag, message, tmp_path, monkeypatch):
-    # In-process (the console script's `main`), so the five cases pay LeRobot's import time once.
+    # In-process (the console script's `main`), so the six cases pay LeRobot's import time once.
     from lerobot_ragdiff.scripts import bench
 
     monkeypatch.setattr("sys.argv", ["lerobot-ragdiff-bench", *flag.split(), f"--output_dir={tmp_path}"])
@@ -69,7 +69,8 @@ def test_parallel_cells_are_saved_as_they_finish_and_a_failure_loses_none_of_the
     pulled, saved, bar = [], [], _Bar()
 
     def jobs():
-        for job in ((episodes, (2,)), (episodes, (3,)), (failing, ()), (episodes, (5,)), (episodes, (7,))):
+        # The job after the failing one takes 2 s, so the failure is in before a worker is free again.
+        for job in ((episodes, (2,)), (episodes, (3,)), (failing, ()), (episodes, (5, 2.0)), (episodes, (7,))):
             pulled.append(job)
             yield job
 
