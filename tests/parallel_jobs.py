@@ -1,6 +1,5 @@
 """Jobs for `tests/test_bench.py`'s test of `bench.parallel`: module-level, so spawned workers can import them."""
 
-
 import time
 
 
