@@ -34,6 +34,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from lerobot_ragdiff.bench import protocols, tasks  # noqa: E402
@@ -78,6 +79,9 @@ def main() -> None:
     parser.add_argument("--output", type=Path, default=None,
                         help="a JSON file for each episode's scalar figures, per mode (overwritten)")
     args = parser.parse_args()
+    # As in lerobot-ragdiff-bench: batch-1 inference gains nothing from a second thread, and OpenMP
+    # threads stall when a training or a bench shares the cores.
+    torch.set_num_threads(1)
 
     task = tasks.parse_tasks(args.task)[0]
     modes = tasks.parse_modes(args.modes)
