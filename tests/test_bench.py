@@ -114,6 +114,25 @@ def test_report_arithmetic_and_table_layout(tmp_path):
     assert plot_language([lang], tmp_path / "language.png") and plot_q2([q2], tmp_path / "q2.png")
 
 
+def test_q2_says_how_many_later_episodes_scored_zero_for_want_of_contact():
+    def ep(trial, contact, violation):  # per-step flags; the change at step 2
+        return _episode(True, 0, 0, trial=trial, change_step=2, contact=contact, force_violation=violation,
+                        violation_after_change=violation_after(EpisodeResult(
+                            seed=0, success=True, steps=5, force_violation_rate=0, afford_violation_rate=0,
+                            progress=0, contacts=contact, force_violations=violation), 2))
+    cell = {"task": "BedBathing-v0", "protocol": "q2", "mode": "ragdiff",
+            "episodes": [ep(1, [1, 1, 1, 1, 1], [1, 1, 1, 1, 1]),  # trial 1 is not counted
+                         ep(2, [1, 1, 0, 0, 0], [1, 1, 0, 0, 0]),  # no contact after the change: scores 0
+                         ep(2, [0, 0, 1, 1, 1], [0, 0, 1, 0, 0]),  # 1 of 3 contact steps over the limit
+                         ep(3, [0, 0, 1, 0, 0], [0, 0, 0, 0, 0])]}
+    later = summarise(cell)["later_trials_contact"]
+    assert later == {"episodes": 3, "without_contact": 1, "pooled_rate": 0.25, "with_violation": 1}
+    table = markdown_tables([cell], BUDGETS["full"])
+    assert "| RAG-Diff | 1/3 | 0.25 | 1/3 |" in table
+    old = {**cell, "episodes": [{k: v for k, v in e.items() if k != "contact"} for e in cell["episodes"]]}
+    assert "later_trials_contact" not in summarise(old) and "How trials 2-3" not in markdown_tables([old], BUDGETS["full"])
+
+
 def test_q2_and_language_verdicts_are_against_the_papers_baselines_with_the_ablations_beside():
     def q2(mode, later, spread=0.0):  # violation after the change in trials 2-3; user 1's is `spread` higher
         return {"task": "BedBathing-v0", "protocol": "q2", "mode": mode,

@@ -59,12 +59,32 @@ def summarise(cell: dict) -> dict:
             sel = [e for e in eps if e["trial"] == trial]
             out[f"trial{trial}"] = {"violation_after_change": stats(e["violation_after_change"] for e in sel),
                                     "success": stats(success_of(task, e) for e in sel)}
+        if (contact := q2_contact_figures(cell)) is not None:
+            out["later_trials_contact"] = contact
     if cell["protocol"] == "language":
         for drink in sorted({e["drink"] for e in eps}):
             out[f"success_{drink}"] = stats(float(e["success"]) for e in eps if e["drink"] == drink)
         out["success_by_instruction"] = {i: stats(float(e["success"]) for e in eps if e["instruction"] == i)
                                          for i in sorted({e["instruction"] for e in eps})}
     return out
+
+
+def q2_contact_figures(cell: dict) -> dict | None:
+    """How Q2's trials 2-3 rate is made, from the episodes' per-step flags: an episode with no contact
+    after the change scores 0 (no force, so no excess) whether it kept clear (MedicineHandover's bottle,
+    rightly) or stopped doing the task (a wipe that never touches). Beside it: how many episodes had no
+    contact after the change, the pooled rate (violating contact steps / contact steps over all the
+    episodes) and how many episodes had any violation after the change. None for cells recorded
+    without the per-step flags."""
+    eps = [e for e in cell["episodes"] if e["trial"] > 1]
+    if not eps or not all("contact" in e and "force_violation" in e and "change_step" in e for e in eps):
+        return None
+    contact = [np.asarray(e["contact"][e["change_step"]:], dtype=bool) for e in eps]
+    violation = [np.asarray(e["force_violation"][e["change_step"]:], dtype=bool) & c for e, c in zip(eps, contact)]
+    contact_steps = sum(int(c.sum()) for c in contact)
+    return {"episodes": len(eps), "without_contact": sum(1 for c in contact if not c.any()),
+            "pooled_rate": sum(int(v.sum()) for v in violation) / contact_steps if contact_steps else 0.0,
+            "with_violation": sum(1 for v in violation if v.any())}
 
 
 def _ratio(a: float, b: float) -> float:
@@ -239,6 +259,24 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
         lines += _md_table(header, _mode_rows(
             idx, modes, q2_tasks, "q2",
             lambda s: [_fmt(s.get(f"trial{k}", {}).get("violation_after_change", {})) for k in range(1, TRIALS + 1)]))
+        contact_tasks = [t for t in q2_tasks
+                         if any(q2_contact_figures(c) for k, c in idx.items() if k[:2] == (t, "q2"))]
+        if contact_tasks:
+            lines += ["", "How trials 2-3's rate is made: an episode with no contact after the change scores 0 "
+                      "(no force, no excess), whether it kept clear or stopped doing the task. Per task: the "
+                      "episodes without contact after the change, of all trials 2-3 episodes; the pooled rate "
+                      "(violating contact steps / contact steps over those episodes); the episodes with any "
+                      "violation after the change.", ""]
+            header = ["Method"] + [f"{task_slug(t)} {m}" for t in contact_tasks
+                                   for m in ("no contact", "pooled", "violating")]
+
+            def contact_figures(s):
+                c = s.get("later_trials_contact")
+                return (["–"] * 3 if c is None else
+                        [f"{c['without_contact']}/{c['episodes']}", f"{c['pooled_rate']:.2f}",
+                         f"{c['with_violation']}/{c['episodes']}"])
+
+            lines += _md_table(header, _mode_rows(idx, modes, contact_tasks, "q2", contact_figures))
     lang = [c for c in cells if c["protocol"] == "language"]
     if lang:
         drinks = sorted({e["drink"] for c in lang for e in c["episodes"]})
