@@ -113,8 +113,8 @@ def main() -> None:
     # The full budget's protocol (each task's own episode length), on the validation seeds.
     if args.protocol == "q2" and "q2" not in protocols.protocols_for(task):
         raise SystemExit(f"{task} has no Q2 (its users have no force limit)")
-    budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes, q2_users=args.episodes,
-                                 language_episodes=args.episodes)
+    budget = dataclasses.replace(tasks.BUDGETS["full"], q1_episodes=args.episodes, task_q1_episodes=(),
+                                 q2_users=args.episodes, language_episodes=args.episodes)
     seeds = range(first, first + args.episodes)
     run = protocols.RUNNERS[args.protocol]
     applied = tasks.eval_overrides(task, checkpoint) | overrides  # what every mode runs with

@@ -371,7 +371,11 @@ def test_a_cell_is_done_only_with_the_settings_it_was_computed_with(tmp_path):
         return cell_settings("BedBathing-v0", "q1", mode, BUDGETS[budget], checkpoint, memory, overrides)
 
     full = settings()
-    assert full["episodes"] == BUDGETS["full"].q1_episodes and full["checkpoint"] and "memory" not in full
+    assert full["episodes"] == 200 and full["checkpoint"] and "memory" not in full  # the caregiving tasks' count
+    assert cell_settings(PUSHT, "q1", "dp", BUDGETS["full"], checkpoint)["episodes"] == BUDGETS["full"].q1_episodes == 50
+    for bad in (((PUSHT, 0),), (("Nope", 10),)):
+        with pytest.raises(ValueError, match="task_q1_episodes"):
+            dataclasses.replace(BUDGETS["full"], task_q1_episodes=bad)
     assert full["overrides"]["guidance.value_term_weights"] == GUIDANCE_SCALES["BedBathing-v0"]["value_term_weights"]
     store = CellStore(tmp_path / "bench")
     store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "dp", "episodes": [], "settings": full})

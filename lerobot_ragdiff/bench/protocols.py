@@ -111,7 +111,7 @@ def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, first_see
     seeds by default; validation episodes (benchmarks/bench_validation.py) start elsewhere."""
     env_cfg = make_env_config(task, **_episode_length(task, budget))
     runner = make_runner(task, checkpoint, env_cfg, mode, None, **overrides)
-    seeds = range(first_seed, first_seed + budget.q1_episodes)
+    seeds = range(first_seed, first_seed + budget.q1_episodes_for(task))
     return run_episodes(runner, make_env(env_cfg), mode, memory_root, seeds, progress)
 
 
@@ -184,7 +184,7 @@ RUNNERS = {"q1": run_q1, "q2": run_q2, "language": run_language}
 
 
 def cell_size(task: str, protocol: str, budget: Budget) -> int:
-    return {"q1": budget.q1_episodes, "q2": budget.q2_users * TRIALS,
+    return {"q1": budget.q1_episodes_for(task), "q2": budget.q2_users * TRIALS,
             "language": budget.language_episodes}[protocol]
 
 

@@ -281,6 +281,8 @@ class Budget:
     step_fit_steps: int = 0
     task_demos: tuple[tuple[str, int], ...] = ()
     task_train_steps: tuple[tuple[str, int], ...] = ()
+    # Q1 episodes per task where not `q1_episodes` (the cheap caregiving episodes get more).
+    task_q1_episodes: tuple[tuple[str, int], ...] = ()
     # DAgger for DAGGER_TASKS after training: `dagger_iterations` times, the base executes
     # `dagger_rollouts` episodes (`dp`, beta 0), the expert labels every state it visits, and a new base
     # is trained from scratch, with the same flags, on the demonstrations and every labelled rollout so
@@ -308,6 +310,10 @@ class Budget:
         if bad:
             raise ValueError(f"Budget {self.name!r}: task_restart_steps must name benchmark tasks with a positive "
                              f"number of steps, got {bad}")
+        bad = {task: n for task, n in self.task_q1_episodes if task not in TASKS or not (isinstance(n, int) and n > 0)}
+        if bad:
+            raise ValueError(f"Budget {self.name!r}: task_q1_episodes must name benchmark tasks with a positive "
+                             f"number of episodes, got {bad}")
         if not 0 <= self.dagger_rollouts <= DAGGER_MAX_ROLLOUTS or (self.dagger_iterations and not self.dagger_rollouts):
             raise ValueError(f"Budget {self.name!r}: dagger_rollouts must be in [1, {DAGGER_MAX_ROLLOUTS}] with "
                              f"dagger_iterations > 0 (each of the {DAGGER_RECORDERS} recorders has at most 100 env "
@@ -318,6 +324,9 @@ class Budget:
 
     def demos_for(self, task: str) -> int:
         return dict(self.task_demos).get(task, self.demos)
+
+    def q1_episodes_for(self, task: str) -> int:
+        return dict(self.task_q1_episodes).get(task, self.q1_episodes)
 
     def steps_for(self, task: str) -> int:
         return dict(self.task_train_steps).get(task, self.train_steps)
@@ -351,10 +360,14 @@ BUDGETS = {
     # get 200 demos. Q1 has 50 episodes (20 before run Z): at 20 a success rate's standard error is up
     # to 0.11 and a paired difference's up to about 0.15 (BedBathing), so "at least DP's success" could
     # not be told from one episode's luck (docs, run Z). Seeds 1000-1049 hold the earlier runs' 1000-1019.
+    # The caregiving tasks' Q1 has 200 (run AQ): at 50 a paired success difference's standard error was
+    # 0.05-0.09 and BedBathing's verdict turned on two episodes, and their 1,400 episodes take 5-46 min
+    # here, where PushT's 350 take about 70 (12 s each). Seeds 1000-1199 hold the 1000-1049 of before.
     # Q2 has 24 users (6 before run AO): with 6 a trials 2-3 rate's standard error was about 0.12 and a
     # verdict turned on one or two users (ShelfCleaning, docs' run AN). Seeds 2000-2023 hold the earlier 2000-2005.
     "full": Budget("full", demos=60, train_steps=2500, batch_size=64,
                    q1_episodes=50, q2_users=24, language_episodes=12, episode_length=None, save_freq=500, num_workers=2,
+                   task_q1_episodes=tuple((task, 200) for task in CAREGIVING_TASKS),
                    force_fit_steps=20_000, step_fit_rollouts=80, step_fit_steps=10_000, base_success=0.5,
                    dagger_iterations=1, dagger_rollouts=160, task_restart_steps=((PUSHT, 24_000),),
                    task_demos=((PUSHT, 400), ("BedBathing-v0", 200), ("MedicineHandover-v0", 200),

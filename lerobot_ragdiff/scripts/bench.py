@@ -135,7 +135,7 @@ def run(cfg: BenchConfig) -> Path:
         if stale:
             print(f"[bench] recomputing {len(stale)} cell(s) whose settings changed: "
                   + ", ".join(str(path) for path in stale))
-        total = sum(cell_size(t, p, budget) for t, p, _ in todo) + len(sweep) * budget.q1_episodes
+        total = sum(cell_size(t, p, budget) for t, p, _ in todo) + len(sweep) * cell_size(cfg.sensitivity_task, "q1", budget)
         with tqdm(total=total, desc="Evaluating cells", unit="ep") as bar:
 
             def pending():
@@ -152,7 +152,7 @@ def run(cfg: BenchConfig) -> Path:
                 for cell in sweep:
                     if store.has(cell.task, "sensitivity", cell.name,
                                  cell.settings(sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget)):
-                        bar.update(budget.q1_episodes)
+                        bar.update(cell_size(cell.task, "q1", budget))
                         continue
                     yield (cell.run, (sweep_pipeline.checkpoint, sweep_pipeline.memory_root, budget),
                            f"sensitivity {cell.name}")
