@@ -305,19 +305,19 @@ class Budget:
             raise ValueError(f"Budget {self.name!r}: dagger_iterations must be in [0, {DAGGER_MAX_ITERATIONS}] "
                              f"(the env seeds of later iterations would reach {DAGGER_SEED + 500}), "
                              f"got {self.dagger_iterations}")
-        bad = {task: steps for task, steps in self.task_restart_steps if task not in TASKS or not (
-            isinstance(steps, int) and steps > 0)}
-        if bad:
-            raise ValueError(f"Budget {self.name!r}: task_restart_steps must name benchmark tasks with a positive "
-                             f"number of steps, got {bad}")
-        bad = {task: n for task, n in self.task_q1_episodes if task not in TASKS or not (isinstance(n, int) and n > 0)}
-        if bad:
-            raise ValueError(f"Budget {self.name!r}: task_q1_episodes must name benchmark tasks with a positive "
-                             f"number of episodes, got {bad}")
+        self._check_per_task("task_restart_steps", "steps")
+        self._check_per_task("task_q1_episodes", "episodes")
         if not 0 <= self.dagger_rollouts <= DAGGER_MAX_ROLLOUTS or (self.dagger_iterations and not self.dagger_rollouts):
             raise ValueError(f"Budget {self.name!r}: dagger_rollouts must be in [1, {DAGGER_MAX_ROLLOUTS}] with "
                              f"dagger_iterations > 0 (each of the {DAGGER_RECORDERS} recorders has at most 100 env "
                              f"seeds), got {self.dagger_rollouts}")
+
+    def _check_per_task(self, field: str, unit: str) -> None:
+        """A per-task entry (`task_restart_steps`, `task_q1_episodes`): benchmark tasks, positive ints."""
+        bad = {task: n for task, n in getattr(self, field) if task not in TASKS or not (isinstance(n, int) and n > 0)}
+        if bad:
+            raise ValueError(f"Budget {self.name!r}: {field} must name benchmark tasks with a positive "
+                             f"number of {unit}, got {bad}")
 
     def dagger_iterations_for(self, task: str) -> int:
         return self.dagger_iterations if task in DAGGER_TASKS else 0

@@ -135,7 +135,8 @@ def run(cfg: BenchConfig) -> Path:
         if stale:
             print(f"[bench] recomputing {len(stale)} cell(s) whose settings changed: "
                   + ", ".join(str(path) for path in stale))
-        total = sum(cell_size(t, p, budget) for t, p, _ in todo) + len(sweep) * cell_size(cfg.sensitivity_task, "q1", budget)
+        total = (sum(cell_size(t, p, budget) for t, p, _ in todo)
+                 + sum(cell_size(c.task, "q1", budget) for c in sweep))
         with tqdm(total=total, desc="Evaluating cells", unit="ep") as bar:
 
             def pending():
