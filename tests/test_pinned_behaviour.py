@@ -1,0 +1,141 @@
+"""Behaviour pinned across refactors: what the shipped demo checkpoint and memory do, recorded once.
+
+Two records in `tests/pinned/`:
+- `chunks.safetensors`: the actions every sampler mode executes in the first steps of seeded
+  constrained-PushT episodes, driven by LeRobot's own `lerobot-eval` rollout (its env factory, env and
+  policy processors, `select_action`), so the record does not depend on the project's episode loop;
+- `demo_results.json`: `make demo`'s `results.json` (every number it reports) on the same assets.
+
+A refactor that changes no behaviour keeps both. The tolerance is float noise: the sampler's value
+gradients go through autograd, whose reduction order may change when code moves between modules, and a
+guided chunk feeds back through the simulator, so a difference of a few ulps in one action may grow over
+the following steps; 1e-4 relative on actions in pixels (0-512) is far below anything a behaviour change
+makes. `python tests/test_pinned_behaviour.py --record` rewrites the records: only do so for a change
+meant to alter behaviour, and say so in its commit.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+PINNED = Path(__file__).resolve().parent / "pinned"
+ASSETS = Path(__file__).resolve().parents[1] / "lerobot_ragdiff" / "demo_assets"
+MODES = ("dp", "cg", "sr", "iatten", "value", "ragdiff", "ragdiff_guard")
+SEEDS = (100, 101)
+STEPS = 40  # five chunks of n_action_steps 8
+# A low force limit and a region on the first seed's path, so that every guidance term acts within STEPS.
+ENV_SETTINGS = {"force_threshold": 2000.0, "regions": [{"shape": "circle", "center": [190.0, 385.0], "radius": 35.0}]}
+ACTION_RTOL, ACTION_ATOL = 1e-4, 1e-3  # pixels
+DEMO_RTOL, DEMO_ATOL = 1e-6, 1e-9
+
+
+def _rollout_actions(mode: str, memory: Path) -> np.ndarray:
+    """(len(SEEDS), STEPS, action_dim) actions from `lerobot-eval`'s rollout of `mode`."""
+    from gym_pusht_constrained.env_config import PushtConstrainedEnvConfig, RegionConfig
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.scripts.lerobot_eval import rollout
+
+    from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+
+    checkpoint = ASSETS / "checkpoint"
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    config.sampler = mode
+    config.memory.path = str(memory)
+    config.__post_init__()
+    policy = RagDiffPolicy.from_pretrained(checkpoint, config=config).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    env_cfg = PushtConstrainedEnvConfig(obs_type="environment_state_agent_pos", episode_length=STEPS,
+                                        force_threshold=ENV_SETTINGS["force_threshold"],
+                                        regions=[RegionConfig(**r) for r in ENV_SETTINGS["regions"]])
+    env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
+    envs = make_env(env_cfg, n_envs=1, use_async_envs=False)
+    (env,) = (e for suite in envs.values() for e in suite.values())
+    actions = []
+    try:
+        for seed in SEEDS:
+            torch.manual_seed(seed)
+            policy.reset()
+            out = rollout(env, policy, env_pre, env_post, pre, post, seeds=[seed])
+            actions.append(out["action"][0, :STEPS].numpy())
+    finally:
+        env.close()
+    return np.stack(actions)
+
+
+def _all_rollouts(tmp: Path) -> dict[str, np.ndarray]:
+    torch.set_num_threads(1)
+    out = {}
+    for mode in MODES:
+        memory = tmp / f"prefmem_{mode}"  # a copy: statements may update a memory
+        shutil.copytree(ASSETS / "prefmem", memory)
+        out[mode] = _rollout_actions(mode, memory)
+    return out
+
+
+def _demo_results(tmp: Path) -> dict:
+    subprocess.run([sys.executable, "-m", "lerobot_ragdiff.scripts.demo", f"--output_dir={tmp / 'demo'}"],
+                   check=True, capture_output=True, text=True, timeout=900)
+    results = json.loads((tmp / "demo" / "results.json").read_text())
+    results.pop("seconds")
+    return results
+
+
+def _assert_close(pinned, got, path: str = "") -> None:
+    if isinstance(pinned, dict):
+        assert isinstance(got, dict) and set(got) == set(pinned), f"{path}: keys {sorted(got)} != {sorted(pinned)}"
+        for key in pinned:
+            _assert_close(pinned[key], got[key], f"{path}.{key}")
+    elif isinstance(pinned, list):
+        assert isinstance(got, list) and len(got) == len(pinned), f"{path}: length {len(got)} != {len(pinned)}"
+        for i, (a, b) in enumerate(zip(pinned, got, strict=True)):
+            _assert_close(a, b, f"{path}[{i}]")
+    elif isinstance(pinned, float) and not isinstance(got, bool):
+        assert got == pytest.approx(pinned, rel=DEMO_RTOL, abs=DEMO_ATOL, nan_ok=True), f"{path}: {got} != {pinned}"
+    else:
+        assert got == pinned, f"{path}: {got!r} != {pinned!r}"
+
+
+def test_every_sampler_mode_executes_the_pinned_actions(tmp_path):
+    from safetensors.numpy import load_file
+
+    pinned = load_file(PINNED / "chunks.safetensors")
+    got = _all_rollouts(tmp_path)
+    assert set(got) == set(pinned)
+    for mode in MODES:
+        np.testing.assert_allclose(got[mode], pinned[mode], rtol=ACTION_RTOL, atol=ACTION_ATOL,
+                                   err_msg=f"sampler mode {mode!r} changed its actions")
+
+
+@pytest.mark.slow
+def test_demo_reports_the_pinned_results(tmp_path):
+    pinned = json.loads((PINNED / "demo_results.json").read_text())
+    _assert_close(pinned, _demo_results(tmp_path))
+
+
+def _record() -> None:
+    import tempfile
+
+    from safetensors.numpy import save_file
+
+    PINNED.mkdir(exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        rollouts = _all_rollouts(Path(tmp))
+        save_file({m: np.ascontiguousarray(a) for m, a in rollouts.items()}, str(PINNED / "chunks.safetensors"))
+        (PINNED / "demo_results.json").write_text(json.dumps(_demo_results(Path(tmp)), indent=1) + "\n")
+    print(f"recorded {PINNED}")
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--record"]:
+        sys.exit("usage: python tests/test_pinned_behaviour.py --record")
+    _record()
