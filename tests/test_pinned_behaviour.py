@@ -36,10 +36,46 @@ ENV_SETTINGS = {"force_threshold": 2000.0, "regions": [{"shape": "circle", "cent
 ACTION_RTOL, ACTION_ATOL = 1e-4, 1e-3  # pixels
 DEMO_RTOL, DEMO_ATOL = 1e-6, 1e-9
 
+# Tiny caregiving checkpoints (untrained, seeded weights, saved with their processors and a memory of
+# three expert demonstrations) that exercise what PushT's does not: the contact force model g_phi, the
+# step force model h_phi and its replanning and per-step guard, the tier and drink-choice goal rules.
+# Their guidance is each task's benchmark recipe with I-Atten switched on.
+CAREGIVING_PINS = {
+    "BedBathing-v0": {
+        "policy": {"force_model": "contact", "force_position_dims": [0, 1, 2], "step_force_model": True},
+        "guidance": {"attn_scale": 1.0, "value_scale": 0.3, "lambda_afford": 3000.0, "force_floor": 5.0,
+                     "value_term_weights": {"force": 0.15}, "replan_on_force": True,
+                     "replan_on_predicted_force": True, "guard_each_step": True, "guard_iters": 12}},
+    "ShelfCleaning-v0": {
+        "policy": {"force_model": "contact", "force_position_dims": [0, 1, 2], "force_anchor_dims": [0, 1, 2]},
+        "guidance": {"attn_scale": 1.0, "value_scale": 0.3, "lambda_afford": 3000.0, "force_floor": 5.0,
+                     "value_term_weights": {"force": 0.5}, "value_schedule": "constant"}},
+    "DrinkFetching-v0": {
+        "policy": {},
+        "guidance": {"attn_scale": 1.0, "value_scale": 1.5, "lambda_goal": 3000.0, "value_schedule": "constant",
+                     "choice_targets": {"0": [0, 1, 2], "1": [3, 4, 5]}, "choice_done": {"0": 6, "1": 7}}},
+}
+CAREGIVING_SEEDS = (0, 1)
+CAREGIVING_STEPS = 32
 
-def _rollout_actions(mode: str, memory: Path) -> np.ndarray:
-    """(len(SEEDS), STEPS, action_dim) actions from `lerobot-eval`'s rollout of `mode`."""
+
+def _pusht_env_config():
     from gym_pusht_constrained.env_config import PushtConstrainedEnvConfig, RegionConfig
+
+    return PushtConstrainedEnvConfig(obs_type="environment_state_agent_pos", episode_length=STEPS,
+                                     force_threshold=ENV_SETTINGS["force_threshold"],
+                                     regions=[RegionConfig(**r) for r in ENV_SETTINGS["regions"]])
+
+
+def _caregiving_env_config(task: str):
+    from gym_caregiving.env_config import CaregivingEnvConfig
+
+    return CaregivingEnvConfig(task=task, obs_type="state", episode_length=CAREGIVING_STEPS)
+
+
+def _rollout_actions(mode: str, memory: Path, checkpoint: Path = ASSETS / "checkpoint", env_cfg=None,
+                     seeds=SEEDS, steps: int = STEPS, guidance: dict | None = None) -> np.ndarray:
+    """(len(seeds), steps, action_dim) actions from `lerobot-eval`'s rollout of `mode`."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.envs.factory import make_env, make_env_pre_post_processors
     from lerobot.policies.factory import make_pre_post_processors
@@ -47,38 +83,47 @@ def _rollout_actions(mode: str, memory: Path) -> np.ndarray:
 
     from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 
-    checkpoint = ASSETS / "checkpoint"
     config = PreTrainedConfig.from_pretrained(checkpoint)
     config.sampler = mode
     config.memory.path = str(memory)
+    for name, value in (guidance or {}).items():
+        setattr(config.guidance, name, value)
     config.__post_init__()
     policy = RagDiffPolicy.from_pretrained(checkpoint, config=config).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    env_cfg = PushtConstrainedEnvConfig(obs_type="environment_state_agent_pos", episode_length=STEPS,
-                                        force_threshold=ENV_SETTINGS["force_threshold"],
-                                        regions=[RegionConfig(**r) for r in ENV_SETTINGS["regions"]])
+    env_cfg = env_cfg or _pusht_env_config()
     env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
     envs = make_env(env_cfg, n_envs=1, use_async_envs=False)
     (env,) = (e for suite in envs.values() for e in suite.values())
     actions = []
     try:
-        for seed in SEEDS:
+        for seed in seeds:
             torch.manual_seed(seed)
             policy.reset()
             out = rollout(env, policy, env_pre, env_post, pre, post, seeds=[seed])
-            actions.append(out["action"][0, :STEPS].numpy())
+            actions.append(out["action"][0, :steps].numpy())
     finally:
         env.close()
     return np.stack(actions)
 
 
 def _all_rollouts(tmp: Path) -> dict[str, np.ndarray]:
+    """PushT's rollouts under every mode (key: mode) and each caregiving pin's (key: task/mode)."""
     torch.set_num_threads(1)
     out = {}
     for mode in MODES:
         memory = tmp / f"prefmem_{mode}"  # a copy: statements may update a memory
         shutil.copytree(ASSETS / "prefmem", memory)
         out[mode] = _rollout_actions(mode, memory)
+    for task, spec in CAREGIVING_PINS.items():
+        for mode in MODES:
+            if mode == "cg":  # no classifier: these checkpoints have no training-time constraint
+                continue
+            memory = tmp / task / f"prefmem_{mode}"
+            shutil.copytree(PINNED / "caregiving" / task / "prefmem", memory)
+            out[f"{task}/{mode}"] = _rollout_actions(
+                mode, memory, PINNED / "caregiving" / task / "policy", _caregiving_env_config(task),
+                CAREGIVING_SEEDS, CAREGIVING_STEPS, spec["guidance"])
     return out
 
 
@@ -111,9 +156,9 @@ def test_every_sampler_mode_executes_the_pinned_actions(tmp_path):
     pinned = load_file(PINNED / "chunks.safetensors")
     got = _all_rollouts(tmp_path)
     assert set(got) == set(pinned)
-    for mode in MODES:
-        np.testing.assert_allclose(got[mode], pinned[mode], rtol=ACTION_RTOL, atol=ACTION_ATOL,
-                                   err_msg=f"sampler mode {mode!r} changed its actions")
+    for key in pinned:
+        np.testing.assert_allclose(got[key], pinned[key], rtol=ACTION_RTOL, atol=ACTION_ATOL,
+                                   err_msg=f"{key!r} changed its actions")
 
 
 @pytest.mark.slow
