@@ -3,9 +3,8 @@ log, validation of everything stored or read, constant bytes per update, the cap
 
 import hashlib
 import json
-import subprocess
-import sys
-import textwrap
+import multiprocessing
+import os
 import time
 from pathlib import Path
 
@@ -62,62 +61,53 @@ def reseal(folder: Path) -> None:
 
 
 # --- 1. concurrent writers and readers ---------------------------------------------------------------
-WRITER = textwrap.dedent("""
-    import sys
-    import numpy as np
-    from lerobot_ragdiff.memory.store import PrefMem
-    from lerobot_ragdiff.preferences import Preference
-    root, w = sys.argv[1], int(sys.argv[2])
+def writer(root: str, w: int, acks: str) -> None:
     rng = np.random.default_rng(100 + w)
     live = PrefMem.load(root)  # a policy with persist_updates: one long-lived memory, saved per update
-    for k in range(15):
-        # as `lerobot-ragdiff-memory update` does: load, overwrite one entry, save
-        cli = PrefMem.load(root)
-        i = 10 * w + k % 10
-        cli.preferences[i] = cli.preferences[i].merged_with(Preference(force_threshold=1.0 + w + k / 100))
-        cli.preferences[39] = cli.preferences[39].merged_with(
-            Preference(force_threshold=float(k + 1)) if w == 0 else Preference(instruction=f"from {w} {k}"))
-        cli.save()
-        print("ack-update", i, 1.0 + w + k / 100, flush=True)
-        # the delta rule: a key far from every entry appends one
-        key = rng.normal(size=live.dim).astype(np.float32)
-        key /= np.linalg.norm(key)
-        live.update(key, Preference(force_threshold=100.0 * (w + 1) + k), delta=1.01,
-                    window={name: value[0] for name, value in live.snippets.items()})
-        live.save()
-        print("ack-append", 100.0 * (w + 1) + k, flush=True)
-""")
+    with open(acks, "w") as out:
+        for k in range(15):
+            # as `lerobot-ragdiff-memory update` does: load, overwrite entries, save
+            cli = PrefMem.load(root)
+            i = 10 * w + k % 10
+            cli.preferences[i] = cli.preferences[i].merged_with(Preference(force_threshold=1.0 + w + k / 100))
+            cli.preferences[39] = cli.preferences[39].merged_with(
+                Preference(force_threshold=float(k + 1)) if w == 0 else Preference(instruction=f"from {w} {k}"))
+            cli.save()
+            print("ack-update", i, 1.0 + w + k / 100, file=out, flush=True)
+            # the delta rule: a key far from every entry appends one
+            live.update(far_key(rng, live.dim), Preference(force_threshold=100.0 * (w + 1) + k), delta=1.01,
+                        window=window(live))
+            live.save()
+            print("ack-append", 100.0 * (w + 1) + k, file=out, flush=True)
 
-READER = textwrap.dedent("""
-    import os, sys
-    from lerobot_ragdiff.memory.store import PrefMem
-    root, stop = sys.argv[1], sys.argv[2]
-    loads = failures = 0
+
+def reader(root: str, stop: str, result: str) -> None:
+    loads, failures = 0, []
     while not os.path.exists(stop):
         try:
             assert len(PrefMem.load(root)) >= 40
             loads += 1
-        except Exception as err:  # noqa: BLE001
-            failures += 1
-            print("failure", repr(err), file=sys.stderr, flush=True)
-    print(loads, failures)
-""")
+        except Exception as err:  # noqa: BLE001  (any failure counts)
+            failures.append(repr(err))
+    Path(result).write_text(json.dumps({"loads": loads, "failures": failures}))
 
 
 def test_two_writers_lose_no_acknowledged_update_and_readers_never_fail(tmp_path):
     root = tmp_path / "memory"
     make_memory(root=root).save()
-    stop = tmp_path / "stop"
-    reader = subprocess.Popen([sys.executable, "-c", READER, str(root), str(stop)], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
-    writers = [subprocess.Popen([sys.executable, "-c", WRITER, str(root), str(w)], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True) for w in (0, 1)]
-    outs = [w.communicate(timeout=300) for w in writers]
+    stop, result = tmp_path / "stop", tmp_path / "reader.json"
+    fork = multiprocessing.get_context("fork")  # the test's imports are inherited: no interpreter start-up
+    reading = fork.Process(target=reader, args=(str(root), str(stop), str(result)))
+    reading.start()
+    writers = [fork.Process(target=writer, args=(str(root), w, str(tmp_path / f"acks{w}"))) for w in (0, 1)]
+    for process in writers:
+        process.start()
+    for process in writers:
+        process.join(timeout=300)
+        assert process.exitcode == 0
     stop.touch()
-    reader_out, reader_err = reader.communicate(timeout=120)
-    for w, (out, err) in zip(writers, outs, strict=True):
-        assert w.returncode == 0, err
-    acks = [line.split() for out, _ in outs for line in out.splitlines()]
+    reading.join(timeout=60)
+    acks = [line.split() for w in (0, 1) for line in (tmp_path / f"acks{w}").read_text().splitlines()]
     assert len(acks) == 60
 
     memory = PrefMem.load(root)
@@ -132,9 +122,8 @@ def test_two_writers_lose_no_acknowledged_update_and_readers_never_fail(tmp_path
         assert memory.preferences[i].force_threshold == pytest.approx(force)
     # both writers changed entry 39 (different fields): both changes survive
     assert memory.preferences[39].force_threshold == 15.0 and memory.preferences[39].instruction == "from 1 14"
-    loads, failures = map(int, reader_out.split())
-    assert failures == 0, reader_err
-    assert loads > 0
+    read = json.loads(result.read_text())
+    assert read["failures"] == [] and read["loads"] > 0
     assert not list(root.glob(".*.tmp")) and not list(root.glob(".index-*.partial"))
     assert len(list(root.glob("index-*"))) <= 2
 
@@ -302,8 +291,9 @@ def test_persistence_cost_per_update_does_not_grow_with_the_memory(tmp_path):
     cost, seconds = {}, {}
     for n in (1_000, 20_000):
         root = tmp_path / str(n)
-        make_memory(n=n, dim=128, root=root).save()
-        memory = PrefMem.load(root)
+        # the exact index at both sizes: what is measured is persistence, not FAISS's graph build
+        make_memory(n=n, dim=128, root=root, index_kind="exact").save()
+        memory = PrefMem.load(root, index_kind="exact")
         rng = np.random.default_rng(n)
         cost[n], times = [], []
         for k in range(12):
@@ -318,7 +308,7 @@ def test_persistence_cost_per_update_does_not_grow_with_the_memory(tmp_path):
             memory.save()
             cost[n].append((overwrite, written_bytes(root, before)))
         seconds[n] = float(np.median(times))
-        loaded = PrefMem.load(root)
+        loaded = PrefMem.load(root, index_kind="exact")
         assert len(loaded) == n + 12 and loaded.preferences[11].force_threshold == 12.0
     for (small_set, small_append), (big_set, big_append) in zip(cost[1_000], cost[20_000], strict=True):
         assert big_set <= small_set + 64 and big_append <= small_append + 64

@@ -331,7 +331,8 @@ class PrefMem:
         self.text_embeddings = text_embeddings
         self.snippets = snippets
         self.entries = entries
-        self.preferences = [self._parse_preference(e, i) for i, e in enumerate(entries)]
+        parsed = {}  # entries often share a preference: parse (and check) each distinct one once
+        self.preferences = [self._parse_preference(e, i, parsed) for i, e in enumerate(entries)]
         self.manifest = manifest
         self.root = Path(root) if root is not None else None
         self.max_entries = max_entries
@@ -344,14 +345,21 @@ class PrefMem:
         self._mark_synced(None, None, 0)
 
     @staticmethod
-    def _parse_preference(entry, i: int) -> Preference:
+    def _parse_preference(entry, i: int, parsed: dict) -> Preference:
         if not isinstance(entry, dict):
             raise PrefMemError(f"Entry {i}: its annotation is not an object")
-        check_preference_values(entry.get("preference", {}), i)
+        value = entry.get("preference") or {}
         try:
-            return Preference.from_dict(entry.get("preference") or {})
-        except (TypeError, ValueError, KeyError, AttributeError) as err:
+            text = json.dumps(value, sort_keys=True)
+        except (TypeError, ValueError) as err:
             raise PrefMemError(f"Entry {i}: its preference is invalid: {err}") from err
+        if text not in parsed:
+            check_preference_values(value, i)
+            try:
+                parsed[text] = Preference.from_dict(value)
+            except (TypeError, ValueError, KeyError, AttributeError) as err:
+                raise PrefMemError(f"Entry {i}: its preference is invalid: {err}") from err
+        return parsed[text]
 
     # --- basic facts -------------------------------------------------------------------------------
     def __len__(self) -> int:
