@@ -97,16 +97,21 @@ def test_two_writers_lose_no_acknowledged_update_and_readers_never_fail(tmp_path
     make_memory(root=root).save()
     stop, result = tmp_path / "stop", tmp_path / "reader.json"
     fork = multiprocessing.get_context("fork")  # the test's imports are inherited: no interpreter start-up
-    reading = fork.Process(target=reader, args=(str(root), str(stop), str(result)))
-    reading.start()
-    writers = [fork.Process(target=writer, args=(str(root), w, str(tmp_path / f"acks{w}"))) for w in (0, 1)]
-    for process in writers:
-        process.start()
-    for process in writers:
-        process.join(timeout=300)
-        assert process.exitcode == 0
-    stop.touch()
-    reading.join(timeout=60)
+    reading = fork.Process(target=reader, args=(str(root), str(stop), str(result)), daemon=True)
+    writers = [fork.Process(target=writer, args=(str(root), w, str(tmp_path / f"acks{w}")), daemon=True)
+               for w in (0, 1)]
+    try:
+        for process in (reading, *writers):
+            process.start()
+        for process in writers:
+            process.join(timeout=300)
+    finally:
+        stop.touch()
+        reading.join(timeout=60)
+        for process in (reading, *writers):
+            if process.is_alive():
+                process.kill()
+    assert [process.exitcode for process in writers] == [0, 0]
     acks = [line.split() for w in (0, 1) for line in (tmp_path / f"acks{w}").read_text().splitlines()]
     assert len(acks) == 60
 
