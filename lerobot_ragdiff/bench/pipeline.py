@@ -22,12 +22,12 @@ from ..modeling_ragdiff import OBS_FORCE
 from ..recording import ANNOTATION_EXECUTED, EPISODE_LOG, write_merged_log
 from .tasks import (DAGGER_RECORDERS, DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED,
                     STEP_FIT_TASKS, TASK_GUIDANCE, Budget, dagger_seed, env_flags, eval_sampling, make_env_config,
-                    policy_flags, task_slug)
+                    policy_flags, task_slug, train_flags)
 
 BIN = Path(sys.executable).parent
 # The recorder re-opens the dataset at each checkpoint, and LeRobot reloads every episode's metadata
 # to do so: at one checkpoint per episode a 400-demonstration PushT recording spends most of its time
-# there (docs). A hard kill loses at most 24 episodes; resume re-records them with the same seeds.
+# there. A hard kill loses at most 24 episodes; resume re-records them with the same seeds.
 RECORD_CHECKPOINT_EVERY = 25
 STAGES = ("record", "train", "dagger", "restart", "force_fit", "step_fit", "memory")
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
@@ -41,8 +41,8 @@ class StageError(RuntimeError):
 
 def run_logged(args: list[str], log: Path, stage: str) -> None:
     """Run one stage's CLI, appending its output to `log`. One torch thread unless OMP_NUM_THREADS says
-    otherwise: two threads train 12 % faster on an idle 2-core machine, and trained 8 times slower
-    while a test run shared the cores (docs, run AE)."""
+    otherwise: two threads train a little faster on an idle 2-core machine, and many times slower
+    while another process shares the cores."""
     run_side_by_side([(args, log)], stage)
 
 
@@ -183,7 +183,8 @@ class TaskPipeline:
         recipes = {
             "record": {"demos": b.demos_for(task), "episode_length": b.episode_length},
             "train": {"steps": b.steps_for(task), "batch_size": b.batch_size, "policy_flags": policy_flags(task),
-                      "guidance": TASK_GUIDANCE.get(task, {})},
+                      "guidance": TASK_GUIDANCE.get(task, {}),
+                      **({"train_flags": train_flags(task)} if train_flags(task) else {})},
             "dagger": {"iterations": self.dagger_iterations, "rollouts": b.dagger_rollouts if self.dagger_iterations else 0},
             "restart": {"steps": self.restart_steps},
             "force_fit": {"steps": b.force_fit_steps if self.fits_force else 0},
@@ -262,7 +263,8 @@ class TaskPipeline:
         return [f"--dataset.repo_id={self.repo_id}", f"--dataset.root={dataset_root}", "--policy.push_to_hub=false",
                 f"--steps={steps}", f"--batch_size={b.batch_size}", f"--save_freq={b.save_freq_for(self.task, steps)}",
                 "--log_freq=100", f"--num_workers={b.num_workers}", f"--seed={self.seed}", "--trackio.enable=false",
-                "--env_eval_freq=0", f"--output_dir={output_dir}"]
+                "--env_eval_freq=0", f"--output_dir={output_dir}",
+                *(f"--{name}={value}" for name, value in train_flags(self.task).items())]
 
     def _train(self, iteration: int = 0) -> None:
         """Train the base on the demonstrations, or DAgger iteration `iteration`'s on its aggregate."""
@@ -373,8 +375,8 @@ class TaskPipeline:
     def demonstrations_force_max(self) -> float:
         """The highest force of the demonstrations (their LeRobot statistics), where h_phi's rollout forces
         are capped. `lerobot-ragdiff-fit-force`'s own "demos" reads the checkpoint's statistics, which for
-        a DAgger base (or one given) hold its rollouts' spikes too: run AK's, 2.9 million against the
-        demonstrations' 160,328, so nothing was capped."""
+        a DAgger base (or one given) hold its rollouts' spikes too, far above the demonstrations' highest
+        force, so nothing would be capped."""
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
         stats = LeRobotDatasetMetadata(self.repo_id, root=self.dataset_root).stats
