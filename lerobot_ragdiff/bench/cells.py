@@ -1,4 +1,5 @@
-"""Finished benchmark cells on disk: one JSON file per (task, protocol, mode), written atomically, so a
+"""Benchmark cells: one cell is the episodes of one (task, protocol, mode), computed by `run_cell` (or a
+sensitivity sweep's `SensitivityCell.run`) and kept on disk as one JSON file, written atomically, so a
 rerun skips what is done and parallel runs over disjoint tasks never collide. Each cell records the
 settings it was computed with (`cell_settings`); a rerun recomputes a cell whose settings changed."""
 
@@ -13,7 +14,7 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from .protocols import cell_size
+from .protocols import RUNNERS, cell_size, run_q1
 from .software import software_versions
 from .tasks import MEMORY_MODES, Budget, eval_overrides, task_slug
 
@@ -54,6 +55,15 @@ def memory_digest(memory_root: Path) -> str | None:
         return str(json.loads(manifest.read_text())["checksum"])[:16]
     except (OSError, json.JSONDecodeError, KeyError):
         return None  # a broken memory: the cell's own run reports it
+
+
+def run_cell(task: str, protocol: str, mode: str, checkpoint: Path, memory_root: Path, budget: Budget,
+             progress=None) -> dict:
+    """The cell of (`task`, `protocol`, `mode`): its episodes, with the settings they were computed with."""
+    settings, start = cell_settings(task, protocol, mode, budget, checkpoint, memory_root), time.time()
+    episodes = RUNNERS[protocol](task, mode, checkpoint, memory_root, budget, progress)
+    return {"task": task, "protocol": protocol, "mode": mode, "budget": budget.name, "episodes": episodes,
+            "seconds": time.time() - start, "settings": settings}
 
 
 def cell_settings(task: str, protocol: str, mode: str, budget: Budget, checkpoint: Path,
@@ -123,8 +133,6 @@ class SensitivityCell:
         return f"{self.scale}={self.value:g}"
 
     def run(self, checkpoint: Path, memory_root: Path, budget: Budget, progress=None) -> dict:
-        from .protocols import run_q1
-
         settings, start = self.settings(checkpoint, memory_root, budget), time.time()
         episodes = run_q1(self.task, "ragdiff", checkpoint, memory_root, budget, progress, **self.overrides)
         return {"task": self.task, "protocol": "sensitivity", "mode": self.name, "scale": self.scale,

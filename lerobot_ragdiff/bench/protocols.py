@@ -1,4 +1,4 @@
-"""The benchmark's evaluation protocols (DESIGN §8), one cell = (task, protocol, sampler mode).
+"""The benchmark's evaluation protocols: how the episodes of one (task, protocol, sampler mode) run.
 
 - Q1, constant preferences: every user states their preference from the start; success, force- and
   afford-violation rates per episode.
@@ -15,7 +15,6 @@ PrefMem too. Every mode sees the same env seeds; an episode's sampler noise is s
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +37,8 @@ def protocols_for(task: str) -> tuple[str, ...]:
     return ("q1", "q2")
 
 
-def _episode_length(task: str, budget: Budget) -> dict:
+def episode_length_override(budget: Budget) -> dict:
+    """The env config's `episode_length` under `budget` ({}: each task's own length)."""
     return {"episode_length": budget.episode_length} if budget.episode_length else {}
 
 
@@ -109,7 +109,7 @@ def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, first_see
            **overrides) -> list[dict]:
     """`overrides`: policy config overrides (the sensitivity sweep's scales). `first_seed`: the Q1
     seeds by default; validation episodes (benchmarks/bench_validation.py) start elsewhere."""
-    env_cfg = make_env_config(task, **_episode_length(task, budget))
+    env_cfg = make_env_config(task, **episode_length_override(budget))
     runner = make_runner(task, checkpoint, env_cfg, mode, None, **overrides)
     seeds = range(first_seed, first_seed + budget.q1_episodes_for(task))
     return run_episodes(runner, make_env(env_cfg), mode, memory_root, seeds, progress)
@@ -118,7 +118,7 @@ def run_q1(task, mode, checkpoint, memory_root, budget, progress=None, first_see
 def q2_env_configs(task: str, budget: Budget, seed: int) -> tuple[object, object, int, float, float]:
     """Trial-1 and trials-2/3 env configs for the user of `seed`: (stated, silent, change step, old and
     new force limit)."""
-    base = make_env_config(task, **_episode_length(task, budget))
+    base = make_env_config(task, **episode_length_override(budget))
     probe = make_env(base)
     pref = user_preference(probe, seed)
     probe.close()
@@ -130,14 +130,14 @@ def q2_env_configs(task: str, budget: Budget, seed: int) -> tuple[object, object
 
         make = lambda stated: make_env_config(  # noqa: E731
             task, stated=stated, schedule=[PreferenceChangeConfig(step=step, force_threshold=new)],
-            **_episode_length(task, budget))
+            **episode_length_override(budget))
         return make("changes"), make("never"), step, old, new
     from gym_caregiving.env_config import CaregivingPreferenceChange
 
     make = lambda stated: make_env_config(  # noqa: E731
         task, preference_mode="hidden", force_threshold=old,
         schedule=[CaregivingPreferenceChange(step=step, stated=stated, force_threshold=new)],
-        **_episode_length(task, budget))
+        **episode_length_override(budget))
     return make(True), make(False), step, old, new
 
 
@@ -166,7 +166,7 @@ def run_language(task, mode, checkpoint, memory_root, budget, progress=None, fir
                  **overrides) -> list[dict]:
     """The remembered drink guides through the task's `guidance.choice_targets` (TASK_GUIDANCE, via
     `eval_overrides`). `first_seed` / `overrides`: as for `run_q1`."""
-    env_cfg = make_env_config(task, preference_mode="hidden", **_episode_length(task, budget))
+    env_cfg = make_env_config(task, preference_mode="hidden", **episode_length_override(budget))
     env = make_env(env_cfg)
     if mode in MEMORY_MODES:
         overrides = {"memory.text_encoder": "minilm"} | overrides  # retrieve by the instruction's text embedding
@@ -187,12 +187,3 @@ def cell_size(task: str, protocol: str, budget: Budget) -> int:
     return {"q1": budget.q1_episodes_for(task), "q2": budget.q2_users * TRIALS,
             "language": budget.language_episodes}[protocol]
 
-
-def run_cell(task: str, protocol: str, mode: str, checkpoint: Path, memory_root: Path, budget: Budget,
-             progress=None) -> dict:
-    from .cells import cell_settings  # cells reads cell_size from here
-
-    settings, start = cell_settings(task, protocol, mode, budget, checkpoint, memory_root), time.time()
-    episodes = RUNNERS[protocol](task, mode, checkpoint, memory_root, budget, progress)
-    return {"task": task, "protocol": protocol, "mode": mode, "budget": budget.name, "episodes": episodes,
-            "seconds": time.time() - start, "settings": settings}

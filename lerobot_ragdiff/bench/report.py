@@ -11,7 +11,7 @@ import numpy as np
 
 from ..figures import pyplot, save_figure
 from .cells import CellStore
-from .protocols import Q1_SEED, TRIALS, _episode_length, make_runner, user_preference
+from .protocols import Q1_SEED, TRIALS, episode_length_override, make_runner, user_preference
 from .software import software_lines, software_versions
 from .tasks import ABLATION_MODES, BASELINE_MODES, MODES, PUSHT, TASKS, Budget, make_env_config, task_slug
 
@@ -490,7 +490,7 @@ def render_video(task: str, checkpoint: Path, memory_root: Path, budget: Budget,
     if path.exists():
         return path
     out.mkdir(parents=True, exist_ok=True)
-    env_cfg = make_env_config(task, **_episode_length(task, budget))
+    env_cfg = make_env_config(task, **episode_length_override(budget))
     frames = {}
     for mode in ("dp", "ragdiff"):
         runner = make_runner(task, checkpoint, env_cfg, mode, memory_root)

@@ -98,10 +98,10 @@ def run(cfg: BenchConfig) -> Path:
     from tqdm import tqdm
 
     from lerobot_ragdiff.bench import report
-    from lerobot_ragdiff.bench.cells import CellStore, cell_settings, sensitivity_cells
+    from lerobot_ragdiff.bench.cells import CellStore, cell_settings, run_cell, sensitivity_cells
     from lerobot_ragdiff.bench.parallel import run_parallel
     from lerobot_ragdiff.bench.pipeline import TaskPipeline
-    from lerobot_ragdiff.bench.protocols import cell_size, protocols_for, run_cell
+    from lerobot_ragdiff.bench.protocols import cell_size, protocols_for
     from lerobot_ragdiff.bench.tasks import BUDGETS
 
     # Batch-1 inference of a small model gains nothing from a second thread, and OpenMP threads stall
