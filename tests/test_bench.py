@@ -95,7 +95,11 @@ def test_report_arithmetic_and_table_layout(tmp_path):
     s = summarise(q1)
     assert s["success"]["mean"] == pytest.approx(0.93)  # PushT: max coverage, not the >0.95 flag
     assert s["success_coverage_gt_0.95"]["mean"] == 0.5
-    assert s["force_violation_rate"] == {"mean": pytest.approx(0.3), "std": pytest.approx(0.1), "n": 2}
+    # a mean of per-episode rates: its t interval (1 degree of freedom: t = 12.706)
+    half = 12.7062047 * 0.1
+    assert s["force_violation_rate"] == {"mean": pytest.approx(0.3), "std": pytest.approx(0.1), "n": 2,
+                                         "ci95": pytest.approx([0.3 - half, 0.3 + half]), "interval": "t"}
+    assert s["success_coverage_gt_0.95"]["interval"] == "wilson"  # a rate of successes
     q2 = {"task": "BedBathing-v0", "protocol": "q2", "mode": "ragdiff",
           "episodes": [_episode(True, 0, 0, trial=t, violation_after_change=v) for t, v in ((1, 0.5), (2, 0.25), (3, 0.0))]}
     s2 = summarise(q2)
@@ -108,8 +112,8 @@ def test_report_arithmetic_and_table_layout(tmp_path):
     assert s3["success_can"]["mean"] == 0.5 and s3["success_juice_box"]["mean"] == 1.0
     assert s3["success_by_instruction"]["Bring me the can."]["n"] == 2
     table = markdown_tables([q1, q2, lang], BUDGETS["smoke"])
-    assert "| DP | 0.93 ± 0.03 | 0.30 ± 0.10 | 0.20 ± 0.10 |" in table
-    assert "| RAG-Diff | 0.50 ± 0.00 | 0.25 ± 0.00 | 0.00 ± 0.00 |" in table
+    assert "| DP | 0.93 [0.55, 1.31] | 0.30 [-0.97, 1.57] | 0.20 [-1.07, 1.47] |" in table
+    assert "| RAG-Diff | 0.50 | 0.25 | 0.00 |" in table  # one user per trial: no interval
     assert "| RAG-Diff | 0.67 | 0.50 | 1.00 |" in table  # language: all, can, juice box
     assert plot_language([lang], tmp_path / "language.png") and plot_q2([q2], tmp_path / "q2.png")
 
@@ -148,31 +152,33 @@ def test_q2_and_language_verdicts_are_against_the_papers_baselines_with_the_abla
     # I-Atten DP and V-DP are ablations (paper, Sec. V-B): shown, not counted as baselines
     # ... and the verdict carries RAG-Diff's paired difference to that baseline over users: -0.2 and -0.1
     assert ("- BedBathing Q2 trials 2-3: violation after the change 0.25 vs best baseline CG-DP 0.40 (met); "
-            "best ablation I-Atten 0.10. RAG-Diff minus CG-DP over the same 2 users, ± one standard error: "
-            "-0.15 ± 0.05\n") in table
+            "best ablation I-Atten 0.10. RAG-Diff minus CG-DP over the same 2 users, ± 95 % t interval: "
+            "-0.15 ± 0.64\n") in table
     one_user = [{**c, "episodes": [e for e in c["episodes"] if e.get("user") != 1]} for c in cells]
     assert "over the same" not in markdown_tables(one_user, BUDGETS["full"]).split("## Targets")[1]  # not from one user
     assert "- DrinkFetching by language: RAG-Diff 1.00 vs best baseline 0.00; best ablation V-DP 1.00" in table
 
 
-def test_q1_targets_carry_the_paired_difference_to_dp_and_its_standard_error():
+def test_q1_targets_carry_the_paired_difference_to_dp_and_its_95_percent_interval():
     def cell(mode, rows):  # (seed, success, force rate)
         return {"task": "BedBathing-v0", "protocol": "q1", "mode": mode,
                 "episodes": [_episode(ok, f, 0.0, seed=seed) for seed, ok, f in rows]}
     dp = cell("dp", [(1000, True, 0.4), (1001, True, 0.2), (1002, False, 0.3), (1003, True, 0.5)])
     # listed in another order, and one episode DP did not run: pairs are by seed
     ours = cell("ragdiff", [(1003, True, 0.1), (1002, True, 0.1), (1001, False, 0.2), (1000, True, 0.0), (1004, True, 0.0)])
-    d, se, n = paired_difference("BedBathing-v0", ours, dp, "force_violation_rate")
+    d, half, n = paired_difference("BedBathing-v0", ours, dp, "force_violation_rate")
+    t3 = 3.1824463  # t_{0.975} at 3 degrees of freedom
     assert n == 4 and d == pytest.approx(-0.25)
-    assert se == pytest.approx(np.std([-0.4, 0.0, -0.2, -0.4], ddof=1) / 2)
-    assert paired_difference("BedBathing-v0", ours, dp, "success")[:2] == pytest.approx((0.0, np.sqrt(2 / 3) / 2))
+    assert half == pytest.approx(t3 * np.std([-0.4, 0.0, -0.2, -0.4], ddof=1) / 2)
+    assert paired_difference("BedBathing-v0", ours, dp, "success")[:2] == pytest.approx((0.0, t3 * np.sqrt(2 / 3) / 2))
     table = markdown_tables([dp, ours], BUDGETS["full"])
-    assert ("RAG-Diff minus DP on the same 4 episodes, ± one standard error: success +0.00 ± 0.41, "
-            "force -0.25 ± 0.10, afford +0.00 ± 0.00") in table
+    assert ("RAG-Diff minus DP on the same 4 episodes, ± 95 % t interval: success +0.00 ± 1.30, "
+            "force -0.25 ± 0.30, afford +0.00 ± 0.00") in table
+    assert "| DP | 0.75 [0.30, 0.95] | 0.35 [0.14, 0.56] |" in table  # Wilson for the rate of successes
     assert "- BedBathing base: DP success 0.75 (met: >= 0.5)" in table
     lone = cell("ragdiff", [(1000, True, 0.0)])
     assert paired_difference("BedBathing-v0", lone, dp, "success") is None
-    assert "minus DP" not in markdown_tables([dp, lone], BUDGETS["full"])  # one pair: no standard error
+    assert "minus DP" not in markdown_tables([dp, lone], BUDGETS["full"])  # one pair: no interval
 
 
 def test_report_counts_a_lifted_drink_beside_the_named_drinks_success():

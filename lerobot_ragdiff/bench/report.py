@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..figures import pyplot, save_figure
+from ..stats import mean_summary, paired_t_interval, rate_summary
 from .cells import CellStore
 from .protocols import Q1_SEED, TRIALS, episode_length_override, make_runner, user_preference
 from .software import software_lines, software_versions
@@ -31,6 +32,8 @@ PAPER_TABLE_II = {
                          "ragdiff": (0.84,)},
 }
 METRICS = ("success", "force_violation_rate", "afford_violation_rate")
+INTERVALS = ("95 % intervals over episodes in brackets: Wilson for rates of successes, t for means of "
+             "per-episode values")
 
 
 def success_of(task: str, episode: dict) -> float:
@@ -39,32 +42,34 @@ def success_of(task: str, episode: dict) -> float:
     return float(episode["max_progress"]) if task == PUSHT else float(episode["success"])
 
 
-def stats(values) -> dict:
-    v = np.asarray(list(values), dtype=float)
-    return {"mean": float(v.mean()) if v.size else float("nan"), "std": float(v.std()) if v.size else float("nan"),
-            "n": int(v.size)}
+def success_summary(task: str, episodes: list[dict]) -> dict:
+    """The episodes' success with its 95 % interval: PushT's mean coverage (t), a rate of successes (Wilson)."""
+    values = [success_of(task, e) for e in episodes]
+    return mean_summary(values) if task == PUSHT else rate_summary(values)
 
 
 def summarise(cell: dict) -> dict:
+    """Each figure of `cell` as {"mean", "std", "n", "ci95", "interval"} (`stats.rate_summary` for rates of
+    successes, `stats.mean_summary` for means of per-episode values)."""
     task, eps = cell["task"], cell["episodes"]
-    out = {"success": stats(success_of(task, e) for e in eps),
-           "force_violation_rate": stats(e["force_violation_rate"] for e in eps),
-           "afford_violation_rate": stats(e["afford_violation_rate"] for e in eps)}
+    out = {"success": success_summary(task, eps),
+           "force_violation_rate": mean_summary(e["force_violation_rate"] for e in eps),
+           "afford_violation_rate": mean_summary(e["afford_violation_rate"] for e in eps)}
     if task == PUSHT:
-        out["success_coverage_gt_0.95"] = stats(float(e["success"]) for e in eps)
+        out["success_coverage_gt_0.95"] = rate_summary(e["success"] for e in eps)
     if eps and all("drink_lifted" in e for e in eps):  # DrinkFetching: either drink, named or not
-        out["drink_lifted"] = stats(float(e["drink_lifted"]) for e in eps)
+        out["drink_lifted"] = rate_summary(e["drink_lifted"] for e in eps)
     if cell["protocol"] == "q2":
         for trial in range(1, TRIALS + 1):
             sel = [e for e in eps if e["trial"] == trial]
-            out[f"trial{trial}"] = {"violation_after_change": stats(e["violation_after_change"] for e in sel),
-                                    "success": stats(success_of(task, e) for e in sel)}
+            out[f"trial{trial}"] = {"violation_after_change": mean_summary(e["violation_after_change"] for e in sel),
+                                    "success": success_summary(task, sel)}
         if (contact := q2_contact_figures(cell)) is not None:
             out["later_trials_contact"] = contact
     if cell["protocol"] == "language":
         for drink in sorted({e["drink"] for e in eps}):
-            out[f"success_{drink}"] = stats(float(e["success"]) for e in eps if e["drink"] == drink)
-        out["success_by_instruction"] = {i: stats(float(e["success"]) for e in eps if e["instruction"] == i)
+            out[f"success_{drink}"] = rate_summary(e["success"] for e in eps if e["drink"] == drink)
+        out["success_by_instruction"] = {i: rate_summary(e["success"] for e in eps if e["instruction"] == i)
                                          for i in sorted({e["instruction"] for e in eps})}
     return out
 
@@ -92,17 +97,18 @@ def _ratio(a: float, b: float) -> float:
 
 
 def paired_difference(task: str, ours: dict, reference: dict, metric: str) -> tuple[float, float, int] | None:
-    """`metric` of `ours` minus `reference` over the episodes both ran (the same env seeds), with one
-    standard error of that paired difference and the number of pairs; None below two pairs."""
+    """`metric` of `ours` minus `reference` over the episodes both ran (the same env seeds), the half-width
+    of that paired difference's 95 % t interval and the number of pairs; None below two pairs."""
     def per_seed(cell):
         return {e["seed"]: success_of(task, e) if metric == "success" else float(e[metric]) for e in cell["episodes"]}
 
-    return _paired(per_seed(ours), per_seed(reference))
+    return paired_t_interval(per_seed(ours), per_seed(reference))
 
 
 def paired_q2_difference(ours: dict, reference: dict) -> tuple[float, float, int] | None:
     """Q2's trials 2-3 violation after the change, per user (mean of the two trials), of `ours` minus
-    `reference` over the users both ran, with one standard error and the number of users; None below two."""
+    `reference` over the users both ran, the half-width of its 95 % t interval and the number of users;
+    None below two."""
     def per_user(cell):
         later: dict[int, list[float]] = {}
         for e in cell["episodes"]:
@@ -110,15 +116,7 @@ def paired_q2_difference(ours: dict, reference: dict) -> tuple[float, float, int
                 later.setdefault(e["user"], []).append(float(e["violation_after_change"]))
         return {user: np.mean(v) for user, v in later.items()}
 
-    return _paired(per_user(ours), per_user(reference))
-
-
-def _paired(a: dict, b: dict) -> tuple[float, float, int] | None:
-    """Mean of a[k] - b[k] over the keys both have, its standard error and the pairs; None below two."""
-    diff = np.array([a[k] - b[k] for k in sorted(a.keys() & b.keys())])
-    if diff.size < 2:
-        return None
-    return float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(diff.size)), int(diff.size)
+    return paired_t_interval(per_user(ours), per_user(reference))
 
 
 def _paired_note(task: str, ours: dict, dp: dict) -> str:
@@ -127,8 +125,8 @@ def _paired_note(task: str, ours: dict, dp: dict) -> str:
     if any(f is None for f in figures.values()):
         return ""
     n = next(iter(figures.values()))[2]
-    return (f". RAG-Diff minus DP on the same {n} episodes, ± one standard error: "
-            + ", ".join(f"{name} {d:+.2f} ± {se:.2f}" for name, (d, se, _) in figures.items()))
+    return (f". RAG-Diff minus DP on the same {n} episodes, ± 95 % t interval: "
+            + ", ".join(f"{name} {d:+.2f} ± {half:.2f}" for name, (d, half, _) in figures.items()))
 
 
 def target_checks(cells: list[dict], base_success: float | None = None) -> list[str]:
@@ -137,7 +135,7 @@ def target_checks(cells: list[dict], base_success: float | None = None) -> list[
     violation rates <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2
     trials 2-3; success by language where the baselines have no cue. Baselines are the paper's (DP,
     CG-DP, SR); the best ablation is shown beside, without a verdict. Each Q1 line ends with the
-    paired differences to DP and their standard errors, each Q2 line with the paired difference to the
+    paired differences to DP and their 95 % intervals, each Q2 line with the paired difference to the
     best baseline over users, so that a verdict decided by one episode or user reads as such."""
     idx = _index(cells)
     lines = []
@@ -173,8 +171,8 @@ def target_checks(cells: list[dict], base_success: float | None = None) -> list[
             lines.append(f"- {task_slug(task)} Q2 trials 2-3: violation after the change {later['ragdiff']:.2f} vs "
                          f"best baseline {LABELS.get(best, '-')} {baselines.get(best, float('nan')):.2f} ({verdict})"
                          + _best_ablation({m: v for m, v in later.items() if m in ABLATION_MODES}, min)
-                         + (f". RAG-Diff minus {LABELS[best]} over the same {paired[2]} users, ± one standard "
-                            f"error: {paired[0]:+.2f} ± {paired[1]:.2f}" if paired else ""))
+                         + (f". RAG-Diff minus {LABELS[best]} over the same {paired[2]} users, ± 95 % t "
+                            f"interval: {paired[0]:+.2f} ± {paired[1]:.2f}" if paired else ""))
     lang = {c["mode"]: summarise(c)["success"]["mean"] for c in cells if c["protocol"] == "language"}
     if "ragdiff" in lang:
         others = {m: v for m, v in lang.items() if m in BASELINE_MODES}
@@ -211,10 +209,21 @@ def paper_side_by_side(cells: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _fmt(s: dict, std: bool = True) -> str:
+def _fmt(s: dict, interval: bool = True) -> str:
+    """A figure's mean, with its 95 % interval where asked and defined (at least two episodes)."""
     if not s or s["n"] == 0:
         return "–"
-    return f"{s['mean']:.2f} ± {s['std']:.2f}" if std else f"{s['mean']:.2f}"
+    low, high = s.get("ci95", (np.nan, np.nan))
+    if interval and np.isfinite(low) and np.isfinite(high):
+        return f"{s['mean']:.2f} [{low:.2f}, {high:.2f}]"
+    return f"{s['mean']:.2f}"
+
+
+def _error_bars(summaries: list[dict]) -> np.ndarray:
+    """matplotlib's `yerr` (2 x n: below, above the mean) of the summaries' 95 % intervals (0 where undefined)."""
+    bars = np.array([[s["mean"] - s["ci95"][0], s["ci95"][1] - s["mean"]] for s in summaries], dtype=float).T
+    return np.nan_to_num(bars.reshape(2, -1), nan=0.0)
+
 
 
 def _index(cells: list[dict]) -> dict:
@@ -246,7 +255,7 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
     if q1_tasks:
         lines += [f"## Q1: constant preferences (budget `{budget.name}`)", "",
                   "Success ↑ (PushT: max goal coverage, Diffusion Policy's score), force- and afford-violation "
-                  "rates ↓; mean ± std over episodes.", ""]
+                  f"rates ↓; mean, {INTERVALS}.", ""]
         header = ["Method"] + [f"{task_slug(t)} {m}" for t in q1_tasks for m in ("Succ", "Force", "Afford")]
         lines += _md_table(header, _mode_rows(idx, modes, q1_tasks, "q1",
                                               lambda s: [_fmt(s.get(m, {})) for m in METRICS]))
@@ -254,7 +263,8 @@ def markdown_tables(cells: list[dict], budget: Budget) -> str:
     if q2_tasks:
         lines += ["", "## Q2: changing preferences", "",
                   "Force-violation rate ↓ after the user halves their limit (trial 1: said; trials 2-3: the "
-                  "same change, unsaid; PrefMem kept across trials). Mean ± std over users.", ""]
+                  "same change, unsaid; PrefMem kept across trials). Mean over users, 95 % t interval in "
+                  "brackets.", ""]
         header = ["Method"] + [f"{task_slug(t)} T{k}" for t in q2_tasks for k in range(1, TRIALS + 1)]
         lines += _md_table(header, _mode_rows(
             idx, modes, q2_tasks, "q2",
@@ -315,13 +325,13 @@ def plot_q1_bars(cells: list[dict], path: Path) -> bool:
     for row, task in zip(axes, tasks, strict=True):
         modes = [m for m in MODES if (task, m) in q1]
         for ax, metric in zip(row, METRICS, strict=True):
-            means = [q1[(task, m)][metric]["mean"] for m in modes]
-            stds = [q1[(task, m)][metric]["std"] for m in modes]
-            ax.bar([LABELS[m] for m in modes], means, yerr=stds, capsize=3,
+            figures = [q1[(task, m)][metric] for m in modes]
+            ax.bar([LABELS[m] for m in modes], [f["mean"] for f in figures], yerr=_error_bars(figures), capsize=3,
                    color=["#999" if m == "dp" else "#c84" if m in ("cg", "sr", "value") else "#4a7" for m in modes])
             ax.set_title(f"{task_slug(task)}: {metric.replace('_', ' ')}", fontsize=9)
             ax.tick_params(axis="x", rotation=40, labelsize=7)
-    fig.suptitle("Q1, constant preferences: mean ± std over episodes (grey DP, orange baselines, green ours)")
+    fig.suptitle("Q1, constant preferences: mean and 95 % interval over episodes (grey DP, orange baselines, "
+                 "green ours)")
     save_figure(fig, path, dpi=100)
     return True
 
@@ -420,11 +430,11 @@ def plot_sensitivity(cells: list[dict], path: Path) -> bool:
         xs = [c["value"] for c in sel]
         for metric, style in zip(METRICS, ("o-", "s--", "^:"), strict=True):
             s = [summarise(c)[metric] for c in sel]
-            ax.errorbar(xs, [v["mean"] for v in s], yerr=[v["std"] / np.sqrt(max(v["n"], 1)) for v in s],
-                        fmt=style, capsize=3, label=metric.replace("_", " "))
+            ax.errorbar(xs, [v["mean"] for v in s], yerr=_error_bars(s), fmt=style, capsize=3,
+                        label=metric.replace("_", " "))
         ax.set_xscale("symlog", linthresh=0.1)
         ax.set_xlabel(scale)
-        ax.set_title(f"{task_slug(task)}, RAG-Diff, Q1: varying {scale} (mean ± standard error)", fontsize=9)
+        ax.set_title(f"{task_slug(task)}, RAG-Diff, Q1: varying {scale} (mean, 95 % interval)", fontsize=9)
         ax.legend(fontsize=7)
     save_figure(fig, path, dpi=100)
     return True
