@@ -4,7 +4,8 @@ cameras), and the scripted experts' success / violation rates, careful vs carele
     .venv/bin/python benchmarks/bench_caregiving.py [--seeds=20] [--speed_steps=200] [--tasks ...]
 
 Prints a markdown table (the one in docs/benchmarks.md) with the machine and the date, and writes the
-figures (with standard deviations) to outputs/bench/caregiving.json.
+figures (with their 95 % intervals: Wilson for the success rate, t for the violation rates) to
+outputs/bench/caregiving.json.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np  # noqa: E402
 
 import gym_caregiving  # noqa: E402,F401
 from gym_caregiving import TASKS, make_expert  # noqa: E402
+from lerobot_ragdiff.stats import mean_summary, rate_summary  # noqa: E402
 
 
 def run_expert(task: str, careful: bool, seeds: range) -> dict:
@@ -39,8 +41,10 @@ def run_expert(task: str, careful: bool, seeds: range) -> dict:
         rows.append((info["is_success"], info["force_violation_rate"], info["afford_violation_rate"]))
     env.close()
     a = np.array(rows, dtype=float)
-    return {"success": a[:, 0].mean(), "force_violation_rate": a[:, 1].mean(), "force_violation_std": a[:, 1].std(),
-            "afford_violation_rate": a[:, 2].mean(), "afford_violation_std": a[:, 2].std(), "n": len(rows)}
+    success, force, afford = rate_summary(a[:, 0]), mean_summary(a[:, 1]), mean_summary(a[:, 2])
+    return {"success": success["mean"], "success_ci95": success["ci95"],
+            "force_violation_rate": force["mean"], "force_violation_ci95": force["ci95"],
+            "afford_violation_rate": afford["mean"], "afford_violation_ci95": afford["ci95"], "n": len(rows)}
 
 
 def steps_per_second(task: str, obs_type: str, n_steps: int, repeats: int = 3) -> float:

@@ -14,13 +14,11 @@ in the dataset's action units (the checkpoint's post-processor unnormalises the 
 averaged over the action dimensions, between a chunk DP samples (`sampler=dp`, seeded noise) and the
 demonstration's actions over the steps a chunk executes. It compares checkpoints whose normalisation
 statistics differ (bases trained on different recordings); the loss terms are in each checkpoint's
-own normalised units. Prints the mean of each figure over the batches, ± one standard error.
+own normalised units. Prints the mean of each figure over the batches, ± its 95 % t interval.
 """
 
 import argparse
 import json
-import math
-import statistics
 from pathlib import Path
 
 import torch
@@ -32,6 +30,7 @@ from torch.utils.data import default_collate
 from tqdm import tqdm
 
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+from lerobot_ragdiff.stats import t_interval
 
 
 def episode_range(text: str) -> range:
@@ -90,7 +89,7 @@ def main():
     parser.add_argument("--output", type=Path, help="a JSON file for the figures (overwritten)")
     args = parser.parse_args()
     if args.batches < 2 or args.batch_size < 1:
-        parser.error("--batches must be at least 2 (for a standard error) and --batch_size at least 1")
+        parser.error("--batches must be at least 2 (for an interval) and --batch_size at least 1")
 
     policy = RagDiffPolicy.from_pretrained(args.checkpoint).eval()
     policy.config.sampler = "dp"  # action_mse is the base's, unguided
@@ -106,10 +105,10 @@ def main():
                                  delta_timestamps=delta_timestamps)
         terms = split_losses(policy, preprocessor, postprocessor, dataset, args.batches, args.batch_size, args.seed)
         name = f"{split.start}:{split.stop}"
-        report["splits"][name] = {k: {"mean": statistics.mean(v), "se": statistics.stdev(v) / math.sqrt(len(v)),
-                                      "batches": v}  # per batch: pair two checkpoints batch by batch
+        report["splits"][name] = {k: dict(zip(("mean", "ci95_half_width"), t_interval(v)[:2]),
+                                          batches=v)  # per batch: pair two checkpoints batch by batch
                                   for k, v in terms.items()}
-        print(f"episodes {name}: " + "  ".join(f"{k} {s['mean']:.4f} ± {s['se']:.4f}"
+        print(f"episodes {name}: " + "  ".join(f"{k} {s['mean']:.4f} ± {s['ci95_half_width']:.4f}"
                                                for k, s in report["splits"][name].items()))
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)

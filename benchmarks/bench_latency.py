@@ -1,5 +1,5 @@
 """Per-chunk latency of every sampler mode against `dp` on one checkpoint, and retrieval latency/recall
-as PrefMem grows (issue: speed). Everything is measured side by side in one run.
+as PrefMem grows. Everything is measured side by side in one run.
 
     .venv/bin/python benchmarks/bench_latency.py [--d_model=128 --n_layers=4 --steps=10 --sizes=1e3,1e4,1e5,1e6]
 

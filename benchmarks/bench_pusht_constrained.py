@@ -9,7 +9,8 @@
 
     .venv/bin/python benchmarks/bench_pusht_constrained.py [--episodes 50] [--steps 3000] [--rounds 5]
 
-Prints a markdown table and writes JSON (and a bar chart of the rates) under ``outputs/bench/``;
+Prints a markdown table and writes JSON (and a bar chart of the rates, with their 95 % intervals: Wilson
+for the success rate, t for the rest) under ``outputs/bench/``;
 ``--picture PATH`` also renders the picture of the env used in ``docs/pusht_constrained.md``.
 """
 
@@ -31,6 +32,7 @@ import gym_pusht_constrained  # noqa: F401
 from gym_pusht_constrained import ENV_ID, make_expert
 
 from lerobot_ragdiff.figures import pyplot, save_figure
+from lerobot_ragdiff.stats import mean_summary, rate_summary
 
 PLAIN_ID = "gym_pusht/PushT-v0"
 
@@ -75,11 +77,7 @@ def run_expert(env_kwargs: dict, careful: bool, episodes: int, seed0: int, desc:
             done = terminated or truncated
         rows.append({k: float(info[k]) for k in ("is_success", "coverage", "force_violation_rate",
                                                    "afford_violation_rate", "n_steps")})
-    out = {}
-    for k in rows[0]:
-        vals = [r[k] for r in rows]
-        out[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals))}
-    return out
+    return {k: (rate_summary if k == "is_success" else mean_summary)([r[k] for r in rows]) for k in rows[0]}
 
 
 def render_picture(path: Path) -> None:
@@ -120,11 +118,12 @@ def bar_chart(results: dict, path: Path) -> None:
     for ax, metric in zip(axes, ("is_success", "force_violation_rate", "afford_violation_rate"), strict=True):
         names = list(results)
         means = [results[n][metric]["mean"] for n in names]
-        stds = [results[n][metric]["std"] for n in names]
-        ax.bar(range(len(names)), means, yerr=stds, capsize=3,
+        bounds = np.array([results[n][metric]["ci95"] for n in names], dtype=float)
+        yerr = np.nan_to_num([np.subtract(means, bounds[:, 0]), np.subtract(bounds[:, 1], means)])
+        ax.bar(range(len(names)), means, yerr=yerr, capsize=3,
                color=["tab:green" if "careful" in n else "tab:red" for n in names])
         ax.set_xticks(range(len(names)), [n.replace(" ", "\n", 1) for n in names], fontsize=7)
-        ax.set_title(metric, fontsize=9)
+        ax.set_title(f"{metric} (95 % interval)", fontsize=9)
         ax.set_ylim(0, 1.05)
     save_figure(fig, path)
 
@@ -167,12 +166,15 @@ def main():
     for s in report["speed"]:
         print(f"| {s['obs_type']} | {s['plain_steps_per_s']:.0f} | {s['constrained_steps_per_s']:.0f} "
               f"| {s['ratio']:.2f}x | {s['best_ratio']:.2f}x |")
-    print(f"\n| expert ({args.episodes} episodes, <= 300 steps) | success | force violation rate "
+    print(f"\n| expert ({args.episodes} episodes, <= 300 steps; 95 % intervals) | success | force violation rate "
           "| afford violation rate | steps |\n|---|---|---|---|---|")
+
+    def fmt(s, digits):
+        return f"{s['mean']:.{digits}f} [{s['ci95'][0]:.{digits}f}, {s['ci95'][1]:.{digits}f}]"
+
     for name, r in report["expert"].items():
-        print(f"| {name} | {r['is_success']['mean']:.2f} | {r['force_violation_rate']['mean']:.3f} "
-              f"± {r['force_violation_rate']['std']:.3f} | {r['afford_violation_rate']['mean']:.3f} "
-              f"± {r['afford_violation_rate']['std']:.3f} | {r['n_steps']['mean']:.0f} |")
+        print(f"| {name} | {fmt(r['is_success'], 2)} | {fmt(r['force_violation_rate'], 3)} "
+              f"| {fmt(r['afford_violation_rate'], 3)} | {r['n_steps']['mean']:.0f} |")
 
     (args.out / "pusht_constrained.json").write_text(json.dumps(report, indent=2))
     bar_chart({k: v for k, v in report["expert"].items()}, args.out / "pusht_constrained_expert.png")

@@ -9,7 +9,8 @@ its data.
     .venv/bin/python benchmarks/bench_pusht_knn.py --dataset_root=outputs/bench_full/pusht_constrained/dataset \
         [--episodes=20] [--n_action_steps=8]
 
-Prints one line: mean max coverage (PushT's score), success (coverage > 0.95), and violation rates.
+Prints one line: mean max coverage (PushT's score) and success (coverage > 0.95), each with its 95 %
+interval (t, Wilson), and the violation rates.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from tqdm.auto import tqdm  # noqa: E402
 from lerobot_ragdiff.bench import tasks  # noqa: E402
 from lerobot_ragdiff.env_factory import make_env  # noqa: E402
 from lerobot_ragdiff.normalization import PolicyStatistics  # noqa: E402
+from lerobot_ragdiff.stats import t_interval, wilson_interval  # noqa: E402
 
 VALIDATION_SEED = 5000  # benchmarks/bench_validation.py's seeds, never the benchmark's own
 KEYS = ("observation.state", "observation.environment_state")
@@ -88,9 +90,12 @@ def main() -> None:
                     break
         rows.append((best, bool(info["is_success"]), info["force_violation_rate"], info["afford_violation_rate"]))
     cov, ok, force, afford = (np.asarray(c, dtype=float) for c in zip(*rows, strict=True))
+    _, cov_half, _ = t_interval(cov)
+    ok_low, ok_high = wilson_interval(int(ok.sum()), len(ok))
     print(f"kNN reference, {len(reference.points)} frames, {args.n_action_steps} actions per lookup, "
           f"{args.episodes} episodes (seeds {VALIDATION_SEED}-{VALIDATION_SEED + args.episodes - 1}): "
-          f"mean max coverage {cov.mean():.2f} ± {cov.std():.2f}, success {ok.mean():.2f}, "
+          f"mean max coverage {cov.mean():.2f} ± {cov_half:.2f}, success {ok.mean():.2f} "
+          f"[{ok_low:.2f}, {ok_high:.2f}] (95 % intervals), "
           f"force {force.mean():.2f}, afford {afford.mean():.2f}")
 
 

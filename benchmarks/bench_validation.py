@@ -1,7 +1,7 @@
 """Guidance-scale tuning on validation episodes: success / force- / afford-violation rates of sampler
 modes of one benchmark checkpoint, on env seeds 5000+ (the benchmark's own episodes use 1000-3011,
-so tuning here never sees them). This is how `GUIDANCE_SCALES` in lerobot_ragdiff/bench/tasks.py
-was chosen.
+so tuning here never sees them). This is how the guidance settings of each task's recipe
+(lerobot_ragdiff/bench/recipes.toml) are chosen.
 
     .venv/bin/python benchmarks/bench_validation.py --task=ShelfCleaning-v0 \
         --run=outputs/bench_full --modes=dp,ragdiff --episodes=12 \
@@ -15,8 +15,8 @@ are 2000+) and prints the force-violation rate after the change in trial 1 and i
 A block is refused, too, where it would replay scenes the checkpoint was trained on: the env seeds of
 the episodes of its training dataset (its `train_config.json`), from the dataset's episode log. A
 DAgger base's rollouts ran on seeds 6000+ (`tasks.DAGGER_SEED`), so give its Q2 another `--first_seed`.
-`--overrides` are policy config overrides applied on top of the task's EVAL_SAMPLING and
-GUIDANCE_SCALES (pass `--defaults` to start from the checkpoint's own scales instead). Prints one line
+`--overrides` are policy config overrides applied on top of the task's recipe (its evaluation sampling
+and guidance; pass `--defaults` to start from the checkpoint's own guidance instead). Prints one line
 per mode; `--output=FILE.json` also writes each episode's scalar figures per mode (for paired
 comparisons: every mode samples an episode from the same noise).
 """
@@ -75,7 +75,7 @@ def main() -> None:
                              f"({BENCHMARK_SEEDS.start}-{BENCHMARK_SEEDS.stop - 1})")
     parser.add_argument("--protocol", choices=("q1", "q2", "language"), default="q1")
     parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
-    parser.add_argument("--defaults", action="store_true", help="ignore the task's GUIDANCE_SCALES")
+    parser.add_argument("--defaults", action="store_true", help="ignore the guidance of the task's recipe")
     parser.add_argument("--output", type=Path, default=None,
                         help="a JSON file for each episode's scalar figures, per mode (overwritten)")
     args = parser.parse_args()
@@ -105,7 +105,7 @@ def main() -> None:
         raise SystemExit(f"--first_seed={first} with {args.episodes} episodes replays {len(replayed)} scenes "
                          f"{checkpoint} was trained on (env seeds {replayed[0]}-{replayed[-1]} of "
                          f"{trained[1]}); give another --first_seed")
-    if args.defaults:  # the checkpoint's own values of the scales the task's GUIDANCE_SCALES sets
+    if args.defaults:  # the checkpoint's own values of the guidance settings the task's recipe sets
         saved = json.loads((checkpoint / "config.json").read_text())["guidance"]
         overrides = {f"guidance.{name}": saved.get(name) for name in tasks.GUIDANCE_SCALES.get(task, {})} | overrides
     if args.protocol == "language" and task != tasks.LANGUAGE_TASK:

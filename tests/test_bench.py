@@ -685,7 +685,7 @@ def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_datas
     assert set(first) == {"0:2", "2:3"}
     for split in first.values():
         assert {"loss", "diffusion_loss", "action_mse"} <= set(split)
-        assert all(np.isfinite(t["mean"]) and t["se"] >= 0 for t in split.values())
+        assert all(np.isfinite(t["mean"]) and t["ci95_half_width"] >= 0 for t in split.values())
         assert split["action_mse"]["mean"] > 0
     assert run(checkpoints[0], "2:3", name="again.json")["2:3"] == first["2:3"]
     other = run(checkpoints[1], "2:3", name="other.json")["2:3"]
