@@ -2,7 +2,7 @@
 labelled at the states it visited (``lerobot-ragdiff-record --dagger.policy_path=...``).
 
     .venv/bin/python benchmarks/plot_dagger_labels.py --dataset_root=outputs/run_AH/dagger_6000 \
-        --repo_id=local/dagger_6000 --episodes 0 1 2 --output=docs/img/pusht_dagger_labels.png
+        --repo_id=local/dagger_6000 --episodes 0 1 2 --output=outputs/pusht_dagger_labels.png
 
 One panel per episode: the agent's path (coloured by time), every `--every`-th frame an arrow to the
 policy's executed target (grey) and to the expert's label (red), the T at the first and the last frame

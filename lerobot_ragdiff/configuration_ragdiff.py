@@ -29,7 +29,8 @@ FORCE_LIMIT_RULES = ("nearest", "strictest")
 
 @dataclass
 class GuidanceConfig:
-    """Guidance scales and schedules (DESIGN §5). w(k) = scale * schedule(k); see constraints.schedule_weight.
+    """Guidance scales and schedules of the sampler (sampling.py): w(k) = scale * schedule(k); see
+    constraints.schedule_weight.
 
     Args:
         attn_scale / attn_schedule / attn_window: I-Atten CFG weight w_attn(k).
@@ -84,16 +85,13 @@ class GuidanceConfig:
         replan_on_force: False (default): a chunk's actions run open-loop. True: in the value-guided
             modes a chunk is replanned at the step the measured `observation.force` exceeds the force
             limit that guided it, rather than pressing on with actions planned before the excess.
-            g_phi's error bounds how well a plan keeps the limit (docs/benchmark_runs.md, run R); this
-            acts on what is measured. On BedBathing's validation episodes RAG-Diff's force rate fell
-            from 0.27 to 0.22 at the same success (run S, docs).
+            g_phi's error bounds how well a plan keeps the limit; this acts on what is measured.
         replan_on_predicted_force: False (default). True: the value-guided modes also replan at the
             step the step force model h_phi (`step_force_model`) predicts that the next planned action,
             from the current observation, will press over the limit that guided the chunk: before the
             excess, not after it, which replanning at a measured excess cannot be (the sponge
             overshoots as it lands). Needs a checkpoint with h_phi (`lerobot-ragdiff-fit-force
-            --rollouts`). On BedBathing's validation episodes RAG-Diff's force rate fell from 0.22 to
-            0.12 at 0.71 success (DP 0.76 / 0.34; run T, docs).
+            --rollouts`).
         guard_each_step: False (default): the guardrail projects the sampled chunk under g_phi's force
             limit. True: it projects each action as it is executed instead, under the step force model
             h_phi (`step_force_model`) given the current observation, the measured tool position
@@ -199,7 +197,7 @@ class GuidanceConfig:
 
 @dataclass
 class MemoryConfig:
-    """Where PrefMem lives and how it is queried (DESIGN §6).
+    """Where PrefMem lives and how it is queried (memory/).
 
     Args:
         path: local folder of a memory (written by `lerobot-ragdiff-memory build`).
@@ -285,7 +283,7 @@ class RagDiffConfig(DiffusionConfig):
             snippets are not out of distribution at inference.
         force_head: Train the force model g_phi of the force value function when the dataset has
             `observation.force`.
-        force_model: What g_phi is. "transition" (default, the form of earlier checkpoints): the force
+        force_model: What g_phi is. "transition" (default): the force
             measured one step after action a_t in state s_t, from (s_t, a_t), evaluated on every chunk
             step with the current state. "contact": the force with the tool at position x in the scene
             (`observation.environment_state`), learned from each observation's measured position and
@@ -299,23 +297,20 @@ class RagDiffConfig(DiffusionConfig):
             the whole `observation.environment_state`. A list of environment-state indices, one point
             (len(force_position_dims) indices) after another: g_phi reads the tool position relative to
             each of these scene points instead (ShelfCleaning: the shelf origin, [0, 1, 2]), so a surface
-            that moves from one episode to the next is at the same input wherever it stands. On held-out
-            ShelfCleaning demonstrations g_phi's correlation in contact rose from 0.54 to 0.63, and
-            RAG-Diff's force rate on validation episodes fell from 0.50x DP's to 0.41x (run R, docs).
+            that moves from one episode to the next is at the same input wherever it stands.
         step_force_model: Also keep a step force model h_phi(s_t, a_t) -> f_{t+1} for replanning before
             a predicted excess and the per-step guardrail (`guidance.replan_on_predicted_force`,
             `guidance.guard_each_step`), reading the commanded tool offset a_t - x_t
             (`force_position_dims`) as an input of its own. `lerobot-ragdiff-fit-force --rollouts=N`
-            adds it to a trained checkpoint, fitted on N rollouts of the policy itself: fitted on
-            demonstrations it learns the expert's force regulation, and on BedBathing it predicted the
-            policy's executed actions with R 0.05 in contact, against 0.74 fitted on rollouts (docs).
-            True at training time fits it beside the denoiser on the demonstrations.
+            adds it to a trained checkpoint, fitted on N rollouts of the policy itself (fitted on
+            demonstrations it learns the expert's force regulation, not the policy's). True at training
+            time fits it beside the denoiser on the demonstrations.
         step_force_scale: The force (physical units) that an output of 1 of h_phi stands for; None
             (default): h_phi predicts the force in the policy's `observation.force` normalisation.
             `lerobot-ragdiff-fit-force --rollouts` sets it to the force cap (or the rollouts' highest
-            force): a DAgger base's statistics span its rollouts' spikes (PushT run AJ: 0 - 2.94
-            million, where users' limits are 4,000 - 12,000), and in that normalisation h_phi's fitting
-            error (0.01, 15,000 force units) was larger than the limits it is read against.
+            force): a DAgger base's statistics span its rollouts' force spikes, orders of magnitude
+            above the users' limits, and in that normalisation h_phi's fitting error can exceed the
+            limits it is read against.
         step_force_motion: h_phi also reads the tool's displacement over the last control step (its
             `force_position_dims` in the window's last two observations; needs n_obs_steps >= 2). A
             PD-driven tool's speed, which the force of its push follows, is not in one observation: PushT's
@@ -327,12 +322,14 @@ class RagDiffConfig(DiffusionConfig):
             displacement) in that object's frame: the origin the points' mean, the x axis from the first
             point to the second. Only for a planar tool (two `force_position_dims`). Where the contact is
             is a function of the tool's position relative to the object, which an MLP on world positions
-            resolves poorly: on held-out PushT rollouts (run AM, docs) h_phi's correlation with the
-            measured force went from 0.39 to 0.74 with the T's frame, and 0.78 with the displacement too.
+            resolves poorly.
         aux_lr: Learning rate of the auxiliary heads (g_phi, c_psi), a parameter group of their own;
-            None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
-            nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
-            per mm of commanded height at 2e-4, 0.20 at 1e-3; the sponge is a 0.5 N/mm spring).
+            None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model can stay
+            nearly flat where the force rises steeply at a surface.
+        aux_hidden_dim: Hidden width of the auxiliary heads' MLPs (g_phi, h_phi, c_psi). Experimental: no
+            recipe, test or doc changes it from the default.
+        aux_loss_weight: Weight of the auxiliary heads' losses beside the denoiser's in the training loss.
+            Experimental: no recipe, test or doc changes it from the default.
         use_ema: Keep an exponential moving average of the base's weights during training (`update()`,
             which `lerobot-train` calls after every optimiser step) and sample with it at inference, as
             Chi et al.'s Diffusion Policy does. The auxiliary heads keep their trained weights. Set to

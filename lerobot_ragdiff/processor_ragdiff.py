@@ -47,8 +47,8 @@ def make_ragdiff_pre_post_processors_from_pretrained(
 ):
     """A checkpoint's saved processors (LeRobot's hook for loading them), `observation.preference` left
     un-normalised as in a new one. `lerobot-train --policy.path` (fine-tuning) hands the normaliser the
-    dataset's statistics of every key, and a checkpoint fine-tuned before this hook existed saved them:
-    its preference vectors were normalised and no statement decoded (run AK)."""
+    dataset's statistics of every key, and a checkpoint fine-tuned without this hook saved them: its
+    preference vectors would be normalised and no statement decoded."""
     if preprocessor_overrides and "stats" in preprocessor_overrides.get("normalizer_processor", {}):
         normalizer = dict(preprocessor_overrides["normalizer_processor"])
         normalizer["stats"] = _without_raw_keys(normalizer["stats"] or {})

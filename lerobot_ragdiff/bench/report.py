@@ -130,7 +130,7 @@ def _paired_note(task: str, ours: dict, dp: dict) -> str:
 
 
 def target_checks(cells: list[dict], base_success: float | None = None) -> list[str]:
-    """The issue's targets, checked cell by cell: the base's DP success >= `base_success` (its
+    """The benchmark's targets, checked cell by cell: the base's DP success >= `base_success` (its
     precondition, `Budget.base_success`; None: not checked); RAG-Diff's success >= DP's and its
     violation rates <= 0.4x DP's (Q1); lower violations after the change than every baseline in Q2
     trials 2-3; success by language where the baselines have no cue. Baselines are the paper's (DP,
