@@ -57,7 +57,9 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     config = json.loads((restarted / "train_config.json").read_text())
     assert Path(config["policy"]["pretrained_path"]) == folder / CHECKPOINT and config["steps"] == 3
     assert Path(config["dataset"]["root"]) == folder / "dataset"
-    assert pipeline._trained_checkpoint == restarted  # h_phi, and so the cells, build on it
+    # PushT trains with LeRobot's EMA: h_phi, and so the cells, build on the restart's average
+    average = restarted.parent / "pretrained_model_ema"
+    assert (average / "model.safetensors").is_file() and pipeline._trained_checkpoint == average
     # Fine-tuned, it still reads the user's statements raw: no statistics of the preference channel.
     from safetensors.torch import load_file
 
@@ -65,7 +67,7 @@ def test_dagger_relabels_the_bases_rollouts_and_trains_a_new_base_on_the_aggrega
     assert not [k for k in load_file(normaliser) if k.startswith("observation.preference.")]
     assert [k for k in load_file(normaliser) if k.startswith("observation.state.")]
     args = pipeline.step_fit_args()
-    assert "--policy.path=" + str(restarted) in args
+    assert "--policy.path=" + str(average) in args
     # h_phi's forces are capped at the demonstrations' highest, not at the aggregate's (rollouts' spikes)
     force_max = float(demos.meta.stats["observation.force"]["max"].max())
     assert f"--rollout_force_cap={force_max}" in args and pipeline.demonstrations_force_max() == force_max

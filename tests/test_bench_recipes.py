@@ -51,3 +51,34 @@ def test_a_recipe_with_an_unknown_task_or_entry_is_refused(tmp_path):
     bad_entry.write_text(text + '\n["Serving-v0".guidanse]\nattn_scale = 0.0\n')
     with pytest.raises(ValueError, match=r"Serving-v0's recipe has unknown entries \['guidanse'\]"):
         load_recipes(bad_entry)
+
+
+def test_a_base_trained_with_lerobots_ema_samples_with_its_average(tmp_path, monkeypatch):
+    """PushT trains with `--ema.type=warmup`: LeRobot writes the averaged weights beside each checkpoint's
+    `pretrained_model/`, in `pretrained_model_ema/`. DAgger's rollouts, the fits, PrefMem and the cells use
+    the average; the warm restart trains the trained weights further."""
+    import dataclasses
+
+    from lerobot_ragdiff.bench import pipeline as stages
+    from lerobot_ragdiff.bench.tasks import BUDGETS, train_flags
+
+    assert train_flags(PUSHT) == {"ema.type": "warmup"}
+    budget = dataclasses.replace(BUDGETS["smoke"], dagger_iterations=1)
+    p = stages.TaskPipeline(PUSHT, budget, tmp_path)
+    p.demonstrations_force_max = lambda: 1.0
+    trained = p.dir / "dagger" / "iteration_1" / stages.CHECKPOINT
+    restarted = p.dir / "restart" / stages.CHECKPOINT
+    assert p._base_checkpoint == restarted  # no average on disk: the checkpoint itself
+    for folder in (p.dir / stages.CHECKPOINT, trained, restarted):
+        (folder.parent / "pretrained_model_ema").mkdir(parents=True)
+    average = restarted.parent / "pretrained_model_ema"
+    assert p._base_checkpoint == average
+    assert f"--policy.path={average}" in p.step_fit_args()
+    assert f"--policy.path={trained}" in p.restart_args()  # trained further from its trained weights
+    jobs = []
+    monkeypatch.setattr(stages, "run_side_by_side", lambda commands, stage: jobs.extend(a for a, _ in commands))
+    p._relabel(1)
+    assert jobs and all(f"--dagger.policy_path={p.dir / 'train' / 'checkpoints' / 'last' / 'pretrained_model_ema'}"
+                        in args for args in jobs)
+    given = stages.TaskPipeline(PUSHT, BUDGETS["smoke"], tmp_path, checkpoint=restarted)
+    assert given._base_checkpoint == restarted  # a given checkpoint is used as given

@@ -17,6 +17,7 @@ from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
+from lerobot.utils.constants import PRETRAINED_MODEL_DIR, PRETRAINED_MODEL_EMA_DIR
 
 from ..modeling_ragdiff import OBS_FORCE
 from ..recording import ANNOTATION_EXECUTED, EPISODE_LOG, write_merged_log
@@ -33,6 +34,13 @@ STAGES = ("record", "train", "dagger", "restart", "force_fit", "step_fit", "memo
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 FITTED = Path("force_fit") / "pretrained_model"
 STEP_FITTED = Path("step_fit") / "pretrained_model"
+
+
+def sampling_weights(checkpoint: Path) -> Path:
+    """The folder a trained checkpoint samples with: LeRobot's average of its weights
+    (`pretrained_model_ema/`, beside it) where its training kept one (`--ema.type`), else the checkpoint."""
+    average = checkpoint.parent / PRETRAINED_MODEL_EMA_DIR
+    return average if checkpoint.name == PRETRAINED_MODEL_DIR and average.is_dir() else checkpoint
 
 
 class StageError(RuntimeError):
@@ -139,15 +147,16 @@ class TaskPipeline:
 
     @property
     def _base_checkpoint(self) -> Path:
-        """The base policy: the given one, the warm restart's, the last DAgger iteration's, or the one trained
-        on the demonstrations."""
+        """The base policy: the given one, or the weights to sample with (`sampling_weights`) of the warm
+        restart's, the last DAgger iteration's, or the one trained on the demonstrations."""
         if self.given_checkpoint is not None:
             return self.given_checkpoint
-        return self.dir / "restart" / CHECKPOINT if self.restart_steps else self._last_trained
+        return sampling_weights(self.dir / "restart" / CHECKPOINT if self.restart_steps else self._last_trained)
 
     @property
     def _last_trained(self) -> Path:
-        """The last base trained from scratch: the last DAgger iteration's, or the one on the demonstrations."""
+        """The last base trained from scratch: the last DAgger iteration's, or the one on the demonstrations
+        (its trained weights, which the warm restart trains further)."""
         return self._iteration_dir(self.dagger_iterations) / CHECKPOINT
 
     def _iteration_dir(self, iteration: int) -> Path:
@@ -302,7 +311,7 @@ class TaskPipeline:
         """Iteration `iteration`'s rollouts of the previous base, labelled by the expert, in
         DAGGER_RECORDERS recorders side by side; a rerun resumes each."""
         folder, b = self._iteration_dir(iteration), self.budget
-        policy = self._iteration_dir(iteration - 1) / CHECKPOINT
+        policy = sampling_weights(self._iteration_dir(iteration - 1) / CHECKPOINT)
         jobs = []
         for recorder, episodes in enumerate(np.array_split(np.arange(b.dagger_rollouts), DAGGER_RECORDERS)):
             if not len(episodes):
