@@ -371,7 +371,7 @@ def test_a_cell_is_done_only_with_the_settings_it_was_computed_with(tmp_path):
     checkpoint.mkdir()
     (checkpoint / "model.safetensors").write_bytes(b"weights")
     snippets = {"action": np.zeros((2, 4, 3), np.float32)}
-    PrefMem(np.ones((2, 3), np.float32), snippets, [{}, {}], {"encoder": "policy"}).save(memory)
+    PrefMem(np.eye(3, dtype=np.float32)[:2], snippets, [{}, {}], {"encoder": "policy"}).save(memory)
 
     def settings(mode="dp", budget="full", **overrides):
         return cell_settings("BedBathing-v0", "q1", mode, BUDGETS[budget], checkpoint, memory, overrides)
@@ -391,8 +391,14 @@ def test_a_cell_is_done_only_with_the_settings_it_was_computed_with(tmp_path):
     # a memory mode's cell depends on PrefMem's content too; DP's does not
     with_memory = settings("ragdiff")
     store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "ragdiff", "episodes": [], "settings": with_memory})
-    PrefMem(np.zeros((2, 3), np.float32), snippets, [{}, {}], {"encoder": "policy"}).save(memory)  # rebuilt
+    PrefMem(np.eye(3, dtype=np.float32)[1:], snippets, [{}, {}], {"encoder": "policy"}).save(memory)  # rebuilt
     assert with_memory["memory"] and not store.has("BedBathing-v0", "q1", "ragdiff", settings("ragdiff"))
+    rebuilt = settings("ragdiff")
+    store.save({"task": "BedBathing-v0", "protocol": "q1", "mode": "ragdiff", "episodes": [], "settings": rebuilt})
+    updated = PrefMem.load(memory)  # a statement written back: a change record, not a new index
+    updated.update(np.eye(3, dtype=np.float32)[1], Preference(force_threshold=5.0), delta=0.5)
+    updated.save()
+    assert not store.has("BedBathing-v0", "q1", "ragdiff", settings("ragdiff"))
     assert store.has("BedBathing-v0", "q1", "dp", settings())
     (checkpoint / "model.safetensors").write_bytes(b"retrained")
     assert not store.has("BedBathing-v0", "q1", "dp", settings())

@@ -14,6 +14,7 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..memory.store import content_digest
 from .protocols import RUNNERS, cell_size, run_q1
 from .software import software_versions
 from .tasks import MEMORY_MODES, Budget, eval_overrides, task_slug
@@ -46,15 +47,10 @@ def _canonical(value):
 
 
 def memory_digest(memory_root: Path) -> str | None:
-    """The content checksum PrefMem's live index records in its manifest, or None without a memory."""
-    current = Path(memory_root) / "CURRENT"
-    if not current.is_file():
-        return None
-    manifest = current.parent / current.read_text().strip() / "manifest.json"
-    try:
-        return str(json.loads(manifest.read_text())["checksum"])[:16]
-    except (OSError, json.JSONDecodeError, KeyError):
-        return None  # a broken memory: the cell's own run reports it
+    """A digest of PrefMem's live content (index and change log), or None without a readable memory (a
+    broken memory: the cell's own run reports it)."""
+    digest = content_digest(memory_root)
+    return digest[:16] if digest is not None else None
 
 
 def run_cell(task: str, protocol: str, mode: str, checkpoint: Path, memory_root: Path, budget: Budget,
