@@ -1,7 +1,7 @@
 """How good a checkpoint's force model g_phi is, used as value guidance uses it.
 
 At every frame t of a dataset's demonstrations, the next `horizon` demonstrated actions are scored as
-one chunk, from frame t's state (`RagDiffPolicy._force_fn`, the value functions' own call), and each
+one chunk, from frame t's state (`ForceModels.chunk_force`, the value functions' own call), and each
 step's prediction is compared with the force measured after it. Prints, per checkpoint: the
 correlation (all steps, and steps in contact), the mean absolute error in and out of contact, and
 the slope of the predicted force in the commanded height (N per mm, in contact): the quantity that
@@ -29,7 +29,9 @@ import torch  # noqa: E402
 import lerobot_policy_ragdiff  # noqa: E402,F401  (registers the policy type)
 from lerobot_ragdiff.figures import pyplot, save_figure  # noqa: E402
 from lerobot_ragdiff.force_fit import load_columns  # noqa: E402
-from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy  # noqa: E402
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE  # noqa: E402
+from lerobot_ragdiff.keys import OBS_FORCE  # noqa: E402
+from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy  # noqa: E402
 
 CONTACT = 0.5  # N, as the caregiving envs' CONTACT_EPS
 
@@ -47,16 +49,17 @@ def chunk_pairs(episodes: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndar
 
 
 def evaluate(policy: RagDiffPolicy, cols: dict, horizon: int, height_dim: int) -> dict:
-    if policy.force_head is None:
+    forces = policy.forces
+    if forces.force_head is None:
         raise SystemExit("This checkpoint has no force model (trained without `observation.force`).")
     stats = policy.stats
     as_t = lambda k: torch.tensor(cols[k], dtype=torch.float32)  # noqa: E731
     keys = (OBS_STATE, OBS_ENV_STATE) if policy.config.env_state_feature else (OBS_STATE,)
-    state = policy._state_features({k: stats.normalize(as_t(k), k)[:, None] for k in keys})  # one step per frame
+    state = forces.state_features({k: stats.normalize(as_t(k), k)[:, None] for k in keys})  # one step per frame
     actions = as_t("action")
     start, chunk = chunk_pairs(cols["episode_index"], horizon)
     x = stats.normalize(actions, "action")[torch.from_numpy(chunk)].requires_grad_(True)
-    predicted = policy._force_fn(state[torch.from_numpy(start)][:, None, :])(x)
+    predicted = forces.chunk_force(state[torch.from_numpy(start)][:, None, :])(x)
     (grad,) = torch.autograd.grad(predicted.sum(), x)
     mm = torch.zeros(actions.shape[-1])
     mm[height_dim] = 1e-3

@@ -52,7 +52,7 @@ def attach_random_memory(policy, n: int = 2000) -> None:
                "observation.environment_state": torch.from_numpy(rng.uniform(0, 512, (n, 2, 16)).astype(np.float32))}
     from lerobot_ragdiff.memory.encoders import PolicyEncoder
 
-    encoder = PolicyEncoder(policy)
+    encoder = PolicyEncoder(policy.retrieval)
     snippets = {k: v.numpy() for k, v in windows.items()}
     snippets["action"] = rng.uniform(0, 512, (n, 16, 2)).astype(np.float32)
     memory = PrefMem(encoder.encode_windows(windows), snippets, [{"preference": REGION}] * n,

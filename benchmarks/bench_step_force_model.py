@@ -32,7 +32,8 @@ from lerobot_ragdiff.env_factory import make_env  # noqa: E402
 from lerobot_ragdiff.figures import pyplot, save_figure  # noqa: E402
 from lerobot_ragdiff.evaluation import PolicyRunner  # noqa: E402
 from lerobot_ragdiff.force_fit import collect_step_pairs, step_force_predictions  # noqa: E402
-from lerobot_ragdiff.modeling_ragdiff import OBS_FORCE, RagDiffPolicy  # noqa: E402
+from lerobot_ragdiff.keys import OBS_FORCE  # noqa: E402
+from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy  # noqa: E402
 
 
 def scores(predicted: np.ndarray, measured: np.ndarray, limits: list[float], fraction: float, cap: float) -> dict:
@@ -63,7 +64,7 @@ def main() -> None:
     limits = [float(x) for x in args.limits.split(",")]
     policies = [RagDiffPolicy.from_pretrained(c).eval() for c in checkpoints]
     for checkpoint, policy in zip(checkpoints, policies):
-        if policy.step_force_head is None:
+        if policy.forces.step_force_head is None:
             raise SystemExit(f"{checkpoint} has no step force model h_phi (lerobot-ragdiff-fit-force --rollouts).")
     env_cfg = make_env_config(task)
     runner = PolicyRunner.from_pretrained(checkpoints[0], env_cfg, sampler="dp", **eval_sampling(task))

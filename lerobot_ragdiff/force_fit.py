@@ -1,17 +1,16 @@
 """Fit a trained checkpoint's force models further: the contact model g_phi on its dataset's frames,
-or the step force model h_phi on rollouts of the policy itself.
+or the step force model h_phi on rollouts of the policy itself, through the policy's `ForceModels`.
 
-Beside the denoiser, g_phi gets one update per training step, on the frames of one training batch. On
-ShelfCleaning's demonstrations that leaves its slope in the commanded height at 0.20 N/mm after
-2,000 steps, where the sponge is a 0.5 N/mm spring; 20,000 updates of the head alone reach 0.48
-(docs/benchmark_runs.md, run Q). The slope matters to the guardrail: its projection moves an action by
-the predicted excess over g_phi's gradient, so a flat g_phi moves it too far. Only the force head's
-parameters change; the denoiser, the CG classifier and what PrefMem keys were built from do not.
+Beside the denoiser, g_phi gets one update per training step, on the frames of one training batch,
+which can leave it flatter in the commanded position than the contact it models. The slope matters
+to the guardrail: its projection moves an action by the predicted excess over g_phi's gradient, so a
+flat g_phi moves it too far. Only the force head's parameters change; the denoiser, the CG classifier
+and what PrefMem keys were built from do not.
 
 h_phi (`step_force_model`, the per-step guardrail's model) is fitted on (s_t, a_t, f_{t+1}) triples of
 the policy's own episodes, its executed commands jittered so that the force's response to the command
-is in the data: on BedBathing's demonstrations the commanded offset it reads carries the expert's force
-regulation, and a model fitted there predicted the policy's executed actions with R 0.05 in contact.
+is in the data: in demonstrations the commanded offset it reads carries the expert's own force
+regulation, so a model fitted there does not predict the policy's executed actions.
 """
 
 from __future__ import annotations
@@ -22,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .evaluation import run_episode
-from .modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
+from .keys import OBS_FORCE
+from .modeling_ragdiff import RagDiffPolicy
 
 # The pairs' `observation.state` one step before each row's (the row's own at an episode's first step,
 # as the policy's observation queue repeats it), for h_phi's `step_force_motion`.
@@ -67,11 +67,12 @@ def _frames(policy: RagDiffPolicy, columns: dict[str, np.ndarray],
 def fit_force_head(policy: RagDiffPolicy, columns: dict[str, np.ndarray], steps: int, lr: float = 1e-3,
                    batch_size: int = 64, seed: int = 0, progress: bool = True) -> dict[str, float]:
     """Train `policy`'s contact force head for `steps` updates on random batches of the frames in
-    `columns` (the training loss, `RagDiffPolicy._force_loss`); the rest of the policy is frozen.
+    `columns` (the training loss, `ForceModels.force_loss`); the rest of the policy is frozen.
     Returns the mean squared error (normalised force) over all frames before and after."""
     from tqdm.auto import tqdm
 
-    if policy.force_head is None:
+    forces = policy.forces
+    if forces.force_head is None:
         raise ValueError("This checkpoint has no force model (it was trained without `observation.force`).")
     if policy.config.force_model != "contact":
         raise ValueError(f"Only a contact force model can be fitted on single frames; this checkpoint's is "
@@ -82,16 +83,16 @@ def fit_force_head(policy: RagDiffPolicy, columns: dict[str, np.ndarray], steps:
 
     def mse() -> float:
         with torch.no_grad():
-            return float(policy._force_loss(frames))
+            return float(forces.force_loss(frames))
 
-    head = policy.force_head
+    head = forces.force_head
     before = mse()
     optimizer = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=policy.config.optimizer_weight_decay)
     generator = torch.Generator().manual_seed(seed)
     head.train()
     for _ in tqdm(range(steps), desc="fitting g_phi", unit="step", disable=not progress, mininterval=2.0):
         idx = torch.randint(0, n, (batch_size,), generator=generator)
-        loss = policy._force_loss({k: v[idx] for k, v in frames.items()})
+        loss = forces.force_loss({k: v[idx] for k, v in frames.items()})
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -111,7 +112,7 @@ def collect_step_pairs(runner, env, seeds, noise_std: float, seed: int = 0, prog
     policy = runner.policy
     if policy.config.force_position_dims is None:
         raise ValueError("Collecting step pairs needs `force_position_dims` (the tool position the actions command).")
-    commanded = policy._position_dims(len(policy.config.force_position_dims))
+    commanded = policy.forces.tool_dims
     rng = np.random.default_rng(seed)
     rows = {OBS_STATE: [], PREVIOUS_STATE: [], OBS_ENV_STATE: [], "action": [], OBS_FORCE: []}
     episode_start = 0
@@ -178,14 +179,14 @@ def fit_step_force_head(policy: RagDiffPolicy, pairs: dict[str, np.ndarray], ste
     inputs = (state, policy.stats.normalize(action, ACTION))
     force = np.asarray(pairs[OBS_FORCE], dtype=np.float64)
     policy.config.step_force_scale = float(force_cap if force_cap is not None else max(force.max(), 1e-6))
-    target = policy.step_force_target(frames[OBS_FORCE]).reshape(-1)
+    forces = policy.forces
+    target = forces.step_force_target(frames[OBS_FORCE]).reshape(-1)
     policy.config.step_force_model = True
-    policy.step_force_head = policy._make_step_force_head()
-    head = policy.step_force_head
+    forces.step_force_head = head = forces.make_step_force_head()
 
     def loss_of(idx=None) -> torch.Tensor:
         s, a = (inputs[0], inputs[1]) if idx is None else (inputs[0][idx], inputs[1][idx])
-        pred = head(*policy._step_force_inputs(s, a))
+        pred = head(*forces.step_force_inputs(s, a))
         return torch.nn.functional.mse_loss(pred, target if idx is None else target[idx])
 
     with torch.no_grad():
@@ -210,25 +211,25 @@ _NO_PREVIOUS_STATE = (f"h_phi with `step_force_motion` reads each pair's previou
 
 
 def _step_force_state_of_pairs(policy: RagDiffPolicy, pairs: dict, frames: dict[str, torch.Tensor]) -> torch.Tensor:
-    """h_phi's state input (`RagDiffPolicy._step_force_state`) per pair, from its normalised `frames`."""
+    """h_phi's state input (`ForceModels.step_force_state`) per pair, from its normalised `frames`."""
     window = {k: v[:, None] for k, v in frames.items()}
     if policy.config.step_force_motion:
         if PREVIOUS_STATE not in pairs:
             raise ValueError(_NO_PREVIOUS_STATE)
         previous = _frames(policy, {OBS_STATE: pairs[PREVIOUS_STATE]}, keys=[OBS_STATE])[OBS_STATE]
         window[OBS_STATE] = torch.stack([previous, frames[OBS_STATE]], dim=1)
-    return policy._step_force_state(window)
+    return policy.forces.step_force_state(window)
 
 
 def step_force_predictions(policy: RagDiffPolicy, pairs: dict[str, np.ndarray]) -> np.ndarray:
     """`policy`'s h_phi prediction (physical force) after each pair's action (collect_step_pairs), as
     replanning and the per-step guardrail read it."""
-    if policy.step_force_head is None:
+    if policy.forces.step_force_head is None:
         raise ValueError("This checkpoint has no step force model h_phi.")
     frames = _frames(policy, pairs)
     action = policy.stats.normalize(torch.as_tensor(np.asarray(pairs["action"], dtype=np.float32)), ACTION)
     with torch.no_grad():
-        return policy._step_force_fn(_step_force_state_of_pairs(policy, pairs, frames))(action).numpy()
+        return policy.forces.step_force(_step_force_state_of_pairs(policy, pairs, frames))(action).numpy()
 
 
 def set_step_force_inputs(policy: RagDiffPolicy, motion: bool, frame_dims: tuple[int, ...] | None) -> None:
@@ -241,7 +242,7 @@ def set_step_force_inputs(policy: RagDiffPolicy, motion: bool, frame_dims: tuple
     try:
         config.validate_step_force_inputs()
         if config.force_position_dims is not None:
-            policy._step_force_tool_dim()  # checks the dimensions against the features
+            policy.forces.step_force_tool_dim()  # checks the dimensions against the features
     except ValueError:
         config.step_force_motion, config.step_force_frame_dims = before
         raise

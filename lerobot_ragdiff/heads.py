@@ -64,7 +64,7 @@ class StepForceModel(nn.Module):
     """MLP on (state features, action, tool inputs) -> force one step later, normalised or in units of
     the config's `step_force_scale`.
 
-    The tool inputs (`RagDiffPolicy._step_force_inputs`) are the commanded tool offset, the commanded
+    The tool inputs (`ForceModels.step_force_inputs`) are the commanded tool offset, the commanded
     minus the measured tool position in the action's normalisation, in units of `OFFSET_SCALE`: a
     position-controlled arm presses with a force that follows it, and its millimetres are all but lost
     in positions normalised over a workspace of metres (0.01 of the normalised range is 1-3 mm of a
@@ -77,8 +77,8 @@ class StepForceModel(nn.Module):
 
     OFFSET_SCALE = 0.01  # normalised action units
     # Positions in an object's frame, in normalised action units: an object's size is a small part of
-    # the workspace (PushT's T: about 0.2 of its range), and contact is a sharp function of them. On
-    # held-out PushT rollouts h_phi's correlation with the force was 0.64 in units of 1, 0.78 of 0.1.
+    # the workspace (PushT's T: about 0.2 of its range), and contact is a sharp function of them, so
+    # they are scaled up to the range the MLP resolves.
     FRAME_SCALE = 0.1
 
     def __init__(self, state_dim: int, action_dim: int, tool_dim: int, hidden: int):

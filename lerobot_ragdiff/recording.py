@@ -71,10 +71,8 @@ import contextlib
 import functools
 import importlib
 import inspect
-import json
 import logging
 import math
-import os
 import signal
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -83,15 +81,14 @@ from typing import Any
 
 import numpy as np
 
+from .dataset_repair import CHECKPOINT_DIR, repair_dataset, snapshot  # noqa: F401 - callers name them here
 from .env_factory import make_env
+from .episode_log import EPISODE_LOG, append_record, load_episode_log, trim_log, write_merged_log  # noqa: F401
+from .keys import ANNOTATION_CAREFUL, ANNOTATION_EXECUTED, ANNOTATION_PREFERENCE
 
 logger = logging.getLogger(__name__)
 
-EPISODE_LOG = "meta/ragdiff_episodes.jsonl"
 DEFAULT_METRICS = ("is_success", "coverage", "force_violation_rate", "afford_violation_rate")
-ANNOTATION_CAREFUL = "annotation.careful"
-ANNOTATION_PREFERENCE = "annotation.preference"
-ANNOTATION_EXECUTED = "annotation.executed_action"
 
 
 @dataclass
@@ -344,159 +341,6 @@ class PolicyExecutor:
         return action
 
 
-# ---------------------------------------------------------------------------------------------- episode log
-def load_episode_log(root: str | Path) -> list[dict]:
-    """The per-episode records (seed, expert variant, user, metrics) of a recorded dataset."""
-    path = Path(root) / EPISODE_LOG
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
-def write_merged_log(sources: list[str | Path], merged_root: str | Path) -> bool:
-    """The episode log of a dataset that LeRobot's merge (`lerobot-edit-dataset --operation.type=merge`)
-    built from `sources`, in that order: their records, renumbered as the merge numbers the episodes, each
-    naming its `source`. LeRobot's tools copy only their own metadata. Written only when every source
-    has a complete log (returns whether it was), since a partial one would misname episodes."""
-    records = []
-    for source in sources:
-        log, info = load_episode_log(source), Path(source) / "meta" / "info.json"
-        if not log or not info.exists():
-            return False
-        info = json.loads(info.read_text())
-        if len(log) != info["total_episodes"] or [r["episode_index"] for r in log] != list(range(len(log))):
-            return False
-        records += [r | {"episode_index": len(records) + i, "source": str(source)} for i, r in enumerate(log)]
-    merged = json.loads((Path(merged_root) / "meta" / "info.json").read_text())
-    if merged["total_episodes"] != len(records):
-        raise ValueError(f"The merged dataset at {merged_root} holds {merged['total_episodes']} episodes, its "
-                         f"sources' logs {len(records)}")
-    path = Path(merged_root) / EPISODE_LOG
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
-    os.replace(tmp, path)
-    return True
-
-
-def _append_log(root: Path, record: dict) -> None:
-    path = root / EPISODE_LOG
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _trim_log(root: Path, n_episodes: int) -> list[dict]:
-    """Keep the log lines of the episodes the dataset really holds (after a hard kill)."""
-    records = [r for r in load_episode_log(root) if r["episode_index"] < n_episodes]
-    path = root / EPISODE_LOG
-    if path.exists():
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
-        os.replace(tmp, path)
-    return records
-
-
-CHECKPOINT_DIR = "meta/.ragdiff_checkpoint"
-_CHECKPOINTED = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
-
-
-def _snapshot(root: Path) -> None:
-    """Copy the small metadata files of a finalised dataset (the state `repair_dataset` restores)."""
-    import shutil
-
-    tmp = root / (CHECKPOINT_DIR + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    for rel in _CHECKPOINTED:
-        if (root / rel).exists():
-            shutil.copy2(root / rel, tmp / Path(rel).name)
-    final = root / CHECKPOINT_DIR
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-
-
-def _footer_rows(path: Path) -> int | None:
-    """A parquet file's row count from its footer; None when the file has none (an interrupted write)."""
-    import pyarrow.parquet as pq
-
-    try:
-        return pq.ParquetFile(path).metadata.num_rows
-    except Exception:  # noqa: BLE001 - any unreadable file is an interrupted write
-        return None
-
-
-def repair_dataset(root: str | Path) -> bool:
-    """Bring a recording killed hard (SIGKILL, power loss) while saving back to its last checkpoint.
-
-    Parquet files that were still being written (no footer; meta/tasks.parquet too), and the files of
-    an episode that info.json counts but whose metadata row was never flushed, are removed and the
-    metadata restored from the snapshot taken at the last checkpoint; the frames of an episode written
-    but never counted are removed. Returns True when something was repaired."""
-    import pyarrow.parquet as pq
-
-    root = Path(root)
-    broken, readable = [], {}  # readable: path -> its row count (from the footer the check reads anyway)
-    for sub in ("data", "meta/episodes"):
-        for path in sorted((root / sub).rglob("*.parquet")):
-            rows = _footer_rows(path)
-            if rows is None:
-                broken.append(path)
-            else:
-                readable[path] = rows
-
-    # meta/tasks.parquet is rewritten when an episode brings a new task: a kill there leaves it footer-less
-    # (the snapshot holds the last checkpoint's copy, which the restore below puts back)
-    tasks_path = root / "meta" / "tasks.parquet"
-    if tasks_path.exists() and _footer_rows(tasks_path) is None:
-        broken.append(tasks_path)
-
-    # the episode indices each readable file holds, read once
-    episodes_in = {path: set(pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())
-                   for path in readable}
-
-    # A kill between LeRobot writing info.json and flushing the episode's metadata row leaves every file
-    # readable but info.json counting an episode that meta/episodes does not hold.
-    info_path = root / "meta" / "info.json"
-    listed = sum(rows for p, rows in readable.items() if "meta/episodes" in p.as_posix())
-    total = json.loads(info_path.read_text()).get("total_episodes") if info_path.exists() else listed
-    ahead = total != listed
-    if not broken and not ahead:
-        # A kill after an episode's frames were written but before it was counted: remove them.
-        orphans = [p for p in readable if min(episodes_in[p], default=-1) >= total]
-        for path in orphans:
-            path.unlink()
-        if orphans:
-            logger.warning("Repaired %s: removed %d file(s) of an episode that was never saved.", root, len(orphans))
-        return bool(orphans)
-    snapshot = root / CHECKPOINT_DIR
-    if not snapshot.exists():
-        raise RuntimeError(f"{root} has unreadable files {broken} or metadata ahead of its episodes, and no "
-                           "checkpoint to restore.")
-    kept = json.loads((snapshot / "info.json").read_text())["total_episodes"]
-    # the interrupted save's own files (LeRobot writes each resumed episode to new files)
-    stale = [p for p in readable if min(episodes_in[p], default=-1) >= kept]
-    mixed = [p for p in readable if p not in stale and max(episodes_in[p], default=-1) >= kept]
-    if mixed:
-        raise RuntimeError(f"{root}: {mixed} hold episodes before and after the last checkpoint ({kept} "
-                           "episodes); it cannot be restored without losing saved episodes.")
-    for path in broken + stale:
-        path.unlink()
-    for rel in _CHECKPOINTED:
-        src = snapshot / Path(rel).name
-        if src.exists():
-            tmp = root / (rel + ".tmp")
-            tmp.write_bytes(src.read_bytes())
-            os.replace(tmp, root / rel)
-    logger.warning("Repaired %s: removed %d interrupted file(s), restored the last checkpoint (%d episodes).",
-                   root, len(broken) + len(stale), kept)
-    return True
-
-
 def feature_differences(recorded: dict, wanted: dict) -> list[str]:
     """How a dataset's features differ from those a recording would write, by name, dtype and shape
     (LeRobot's own index features left out)."""
@@ -557,7 +401,7 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                    if any(d.startswith(ANNOTATION_EXECUTED) for d in differences) else "the env flags")
             raise ValueError(f"The dataset at {root} was recorded with other features ({'; '.join(differences)}): "
                              f"resume it with the {how} it was recorded with.")
-        records = _trim_log(root, dataset.meta.total_episodes)
+        records = trim_log(root, dataset.meta.total_episodes)
         recorded_execution = records[-1].get("execution") if records else None
         if recorded_execution is not None and recorded_execution != execution:
             raise ValueError(f"The dataset at {root} was recorded with {recorded_execution} (--action_noise*, "
@@ -649,14 +493,14 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
                 }
                 if execution is not None:
                     record["execution"] = execution
-                _append_log(root, _jsonable(record))
+                append_record(root, _jsonable(record))
                 saved += 1
                 n_success += success
                 bar.update(1)
                 bar.set_postfix(success=f"{n_success}/{saved}", attempts=attempt + 1)
                 if saved % settings.checkpoint_every == 0 and saved < settings.episodes:
                     dataset.finalize()
-                    _snapshot(root)
+                    snapshot(root)
                     dataset = open_resumed()
             else:
                 dataset.clear_episode_buffer()
@@ -673,7 +517,7 @@ def record_dataset(env_cfg, settings: RecordSettings, progress: bool = True):
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
         dataset.finalize()
-        _snapshot(root)
+        snapshot(root)
         env.close()
 
     if settings.push_to_hub:

@@ -459,13 +459,13 @@ def test_choice_targets_put_the_goal_where_the_chosen_object_is_now():
     window = {"observation.environment_state": (env_state / 2 * 2 - 1)[:, None].repeat(1, 2, 1)}  # MIN_MAX to [-1, 1]
     remembered = Preference(force_threshold=5, goal=(9, 9, 9), regions=({"kind": "sphere", "center": (9, 9, 9),
                                                                        "radius": 0.1},), choice=1)
-    [pref] = policy._in_current_scene([remembered], window)
+    [pref] = policy.guidance.in_current_scene([remembered], window)
     assert pref.goal == pytest.approx((1.0, 1.2, 1.4), abs=1e-6)  # the juice box now, not the demo's
     assert pref.regions == () and pref.force_threshold == 5
-    assert policy._in_current_scene([Preference(force_threshold=5)], window)[0] == Preference(force_threshold=5)
+    assert policy.guidance.in_current_scene([Preference(force_threshold=5)], window)[0] == Preference(force_threshold=5)
     cfg.guidance.choice_targets = {"1": [3, 4, 9]}
     with pytest.raises(ValueError, match="out of range"):
-        policy._in_current_scene([remembered], window)
+        policy.guidance.in_current_scene([remembered], window)
 
 
 def test_choice_done_drops_the_goal_once_the_chosen_object_is_held():
@@ -481,26 +481,26 @@ def test_choice_done_drops_the_goal_once_the_chosen_object_is_held():
     env_state = torch.tensor([[0.3, 1.0, 0.0], [0.3, 0.0, 0.0]])  # row 0 holds object 0, row 1 nothing
     window = {"observation.environment_state": (env_state * 2 - 1)[:, None].repeat(1, 2, 1)}  # MIN_MAX to [-1, 1]
     fetch = Preference(force_threshold=5, goal=(0.5, 0.5), choice=0)
-    held, reaching = policy._without_reached_goals([fetch, fetch], window)
+    held, reaching = policy.guidance.without_reached_goals([fetch, fetch], window)
     assert held == Preference(force_threshold=5, choice=0)  # the goal is gone, the force limit stays
     assert reaching == fetch
     other = Preference(goal=(0.5, 0.5), choice=1)  # object 1 is not held: its goal stays
-    assert policy._without_reached_goals([other, None], window) == [other, None]
+    assert policy.guidance.without_reached_goals([other, None], window) == [other, None]
     # The chunk guided to row 1's goal: once row 1 holds its object the rest of the chunk is replanned.
-    assert policy._goals_with_done_flag([held, reaching]) == [(1, 1)]
+    assert policy.guidance.goals_with_done_flag([held, reaching]) == [(1, 1)]
     policy.reset()
-    policy._goals_until_done = [(1, 1)]
+    policy.guidance.goals_until_done = [(1, 1)]
     stale = torch.full((2, 4), 9.0)
     policy._queues["action"].extend([stale, stale])
     obs = {"observation.state": torch.zeros(2, 3), "observation.environment_state": env_state * 2 - 1}
-    assert not policy._guided_goal_reached(obs)  # row 1 holds nothing yet
+    assert not policy.guidance.goal_reached(obs)  # row 1 holds nothing yet
     assert torch.equal(policy.select_action(obs), stale)
     obs["observation.environment_state"] = torch.tensor([[0.3, 0.0, 0.0], [0.3, 1.0, 0.0]]) * 2 - 1
-    assert policy._guided_goal_reached(obs)
+    assert policy.guidance.goal_reached(obs)
     assert not torch.equal(policy.select_action(obs), stale)  # replanned: a fresh chunk, not the stale one
     cfg.guidance.choice_done = {"0": 7}
     with pytest.raises(ValueError, match="out of range"):
-        policy._without_reached_goals([fetch, None], window)
+        policy.guidance.without_reached_goals([fetch, None], window)
 
 
 @pytest.mark.slow

@@ -153,7 +153,7 @@ def test_wrapped_diffusion_base_supports_dp_sr_value_and_refuses_iatten(diffusio
         torch.manual_seed(0)
         with torch.inference_mode():
             assert policy.select_action(obs).shape == (2, 2)
-        chunks[mode] = policy.stats.unnormalize(policy._last_chunk, "action")
+        chunks[mode] = policy.stats.unnormalize(policy.last_chunk, "action")
     inside = {m: ((c - 50.0).norm(dim=-1) < 30.0).float().mean().item() for m, c in chunks.items()}
     assert inside["value"] <= inside["dp"]
     policy.config.sampler = "iatten"

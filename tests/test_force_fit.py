@@ -39,7 +39,7 @@ def slope_n_per_mm(policy, frames) -> float:
     s = policy.stats
     state = s.normalize(torch.tensor(frames[OBS_STATE], dtype=torch.float32), OBS_STATE).requires_grad_(True)
     env = s.normalize(torch.tensor(frames[OBS_ENV_STATE], dtype=torch.float32), OBS_ENV_STATE)
-    force = s.unnormalize(policy.force_head(state, env)[:, None], OBS_FORCE)
+    force = s.unnormalize(policy.forces.force_head(state, env)[:, None], OBS_FORCE)
     (grad,) = torch.autograd.grad(force.sum(), state)
     per_m = 2.0 / float(frames[OBS_STATE][:, 2].max() - frames[OBS_STATE][:, 2].min())  # MIN_MAX to [-1, 1]
     in_contact = frames[OBS_FORCE][:, 0] > 1.0
@@ -56,7 +56,7 @@ def test_fitting_learns_the_contact_stiffness_and_touches_nothing_else():
     assert slope_n_per_mm(policy, frames) == pytest.approx(-STIFFNESS / 1000.0, rel=0.3)
     after = policy.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
-    assert changed and all(k.startswith("force_head.") for k in changed)
+    assert changed and all(k.startswith("forces.force_head.") for k in changed)
 
 
 def test_fitted_checkpoint_is_written_beside_the_source_and_reloads(tmp_path):
@@ -77,7 +77,7 @@ def test_fitted_checkpoint_is_written_beside_the_source_and_reloads(tmp_path):
     reloaded = RagDiffPolicy.from_pretrained(out).eval()
     x = torch.zeros(4, 3)
     env = torch.zeros(4, 1)
-    assert torch.allclose(reloaded.force_head(x, env), policy.force_head(x, env))
+    assert torch.allclose(reloaded.forces.force_head(x, env), policy.forces.force_head(x, env))
 
 
 def test_bad_input_is_named():
@@ -155,11 +155,11 @@ def arm_pairs(n: int = 800, seed: int = 0) -> dict[str, np.ndarray]:
 def test_step_force_model_is_added_fitted_on_pairs_and_reloads(tmp_path):
     pairs = arm_pairs()
     policy = contact_policy(pairs)
-    assert policy.step_force_head is None
+    assert policy.forces.step_force_head is None
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     fit = fit_step_force_head(policy, pairs, steps=1500, lr=3e-3, progress=False)
     assert fit["frames"] == 800 and fit["mse_after"] < 0.1 * fit["mse_before"]
-    assert policy.config.step_force_model and policy.step_force_head is not None
+    assert policy.config.step_force_model and policy.forces.step_force_head is not None
     after = policy.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)  # only the new head is new
     # Its slope in the commanded height, in contact: about -0.8 N/mm (commanding deeper presses harder).
@@ -167,7 +167,7 @@ def test_step_force_model_is_added_fitted_on_pairs_and_reloads(tmp_path):
     state = torch.cat([s.normalize(torch.tensor(pairs[k], dtype=torch.float32), k) for k in (OBS_STATE, OBS_ENV_STATE)], -1)
     action = s.normalize(torch.tensor(pairs["action"], dtype=torch.float32), "action").requires_grad_(True)
     assert fit["scale"] == policy.config.step_force_scale == pytest.approx(pairs[OBS_FORCE].max())
-    force = policy._step_force_fn(state)(action)  # physical units, as replanning and the guardrail read it
+    force = policy.forces.step_force(state)(action)  # physical units, as replanning and the guardrail read it
     (grad,) = torch.autograd.grad(force.sum(), action)
     per_m = 2.0 / float(pairs["action"][:, 2].max() - pairs["action"][:, 2].min())
     pressing = pairs[OBS_FORCE][:, 0] > 2.0
@@ -177,8 +177,8 @@ def test_step_force_model_is_added_fitted_on_pairs_and_reloads(tmp_path):
     reloaded = RagDiffPolicy.from_pretrained(tmp_path / "fitted").eval()
     assert reloaded.config.step_force_model and reloaded.config.step_force_scale == policy.config.step_force_scale
     with torch.no_grad():
-        inputs = policy._step_force_inputs(state[:5], action[:5].detach())
-        assert torch.allclose(reloaded.step_force_head(*inputs), policy.step_force_head(*inputs))
+        inputs = policy.forces.step_force_inputs(state[:5], action[:5].detach())
+        assert torch.allclose(reloaded.forces.step_force_head(*inputs), policy.forces.step_force_head(*inputs))
 
 
 def test_step_force_fit_caps_spikes_far_above_the_data():
@@ -208,14 +208,14 @@ def pressing_error(policy, pairs) -> float:
     state = torch.cat([s.normalize(torch.tensor(pairs[k], dtype=torch.float32), k) for k in (OBS_STATE, OBS_ENV_STATE)], -1)
     action = s.normalize(torch.tensor(pairs["action"], dtype=torch.float32), "action")
     with torch.no_grad():
-        force = policy._step_force_fn(state)(action).numpy()
+        force = policy.forces.step_force(state)(action).numpy()
     pressing = pairs[OBS_FORCE][:, 0] > 2.0
     return float(np.abs(force - pairs[OBS_FORCE][:, 0])[pressing].mean())
 
 
 def test_step_force_model_resolves_forces_where_the_statistics_span_spikes(tmp_path):
-    # A DAgger base: its force statistics hold its rollouts' spikes (PushT run AJ: 0 - 2.94 million where
-    # users' limits are 4,000 - 9,000), h_phi is fitted on forces capped at the demonstrations' highest.
+    # A DAgger base: its force statistics hold its rollouts' spikes (orders of magnitude above users'
+    # limits), h_phi is fitted on forces capped at the demonstrations' highest.
     pairs = arm_pairs()
     cap = float(pairs[OBS_FORCE].max())
     stats_frames = dict(pairs, **{OBS_FORCE: np.r_[pairs[OBS_FORCE], [[1000.0 * cap]]]})
@@ -228,7 +228,7 @@ def test_step_force_model_resolves_forces_where_the_statistics_span_spikes(tmp_p
     assert reloaded.config.step_force_scale == cap
     assert pressing_error(reloaded, pairs) == pytest.approx(pressing_error(policy, pairs))
     force = policy.stats.normalize(torch.tensor([[cap], [0.5 * cap]]), OBS_FORCE)
-    assert torch.allclose(policy.step_force_target(force), torch.tensor([[1.0], [0.5]]), atol=1e-3)
+    assert torch.allclose(policy.forces.step_force_target(force), torch.tensor([[1.0], [0.5]]), atol=1e-3)
     for bad in (-1.0, 0.0, math.inf, math.nan, True, "big"):
         with pytest.raises(ValueError, match="`step_force_scale` must be a positive, finite force"):
             make_config(step_force_scale=bad)
@@ -248,7 +248,7 @@ def test_step_force_fit_names_bad_input():
     transition = contact_policy(pairs, force_model="transition", force_position_dims=None)
     with pytest.raises(ValueError, match="force_position_dims"):
         fit_step_force_head(transition, pairs, steps=1, progress=False)
-    assert policy.step_force_head is None  # nothing was added by a refused fit
+    assert policy.forces.step_force_head is None  # nothing was added by a refused fit
 
 
 def shelf_frames(n: int, low: float, high: float, seed: int) -> dict[str, np.ndarray]:
@@ -273,7 +273,7 @@ def test_anchored_contact_model_reads_the_tool_relative_to_the_scene():
         env = policy.stats.normalize(torch.tensor(held_out[OBS_ENV_STATE], dtype=torch.float32), OBS_ENV_STATE)
         action = policy.stats.normalize(torch.tensor(held_out["action"], dtype=torch.float32)[:, None], "action")
         with torch.no_grad():
-            predicted = policy._force_fn(torch.cat([state, env], -1)[:, None])(action)[:, 0].numpy()
+            predicted = policy.forces.chunk_force(torch.cat([state, env], -1)[:, None])(action)[:, 0].numpy()
             errors[anchors is not None] = float(np.abs(predicted - held_out[OBS_FORCE][:, 0]).mean())
         if anchors:  # moving the tool and the scene together leaves the force where it was
             shift = torch.tensor([0.05, -0.03, 0.02])
@@ -281,7 +281,7 @@ def test_anchored_contact_model_reads_the_tool_relative_to_the_scene():
             state2 = policy.stats.normalize(moved[OBS_STATE], OBS_STATE)
             env2 = policy.stats.normalize(moved[OBS_ENV_STATE], OBS_ENV_STATE)
             with torch.no_grad():
-                again = policy._force_fn(torch.cat([state2, env2], -1)[:, None])(
+                again = policy.forces.chunk_force(torch.cat([state2, env2], -1)[:, None])(
                     policy.stats.normalize(moved["action"][:, None], "action"))[:, 0].numpy()
             np.testing.assert_allclose(again, predicted, atol=1e-3)
     assert errors[True] < 0.5 * errors[False], errors

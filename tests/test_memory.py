@@ -165,7 +165,7 @@ def test_memory_build_covers_the_dataset(policy_and_memory):
     policy.attach_memory(memory)
     entry = memory.entries[4]
     window = {k: torch.from_numpy(memory.snippets[k][4:5]) for k in ("observation.state", "observation.environment_state")}
-    key = policy._encoders[0].encode_windows(window)
+    key = policy.retrieval.window_encoder.encode_windows(window)
     assert memory.query(key, 1).indices[0, 0] == 4 and entry["source"] == "demo"
 
 
@@ -229,13 +229,13 @@ class _FlatForce(torch.nn.Module):
 def test_guardrail_force_projection_is_bounded_per_step():
     config, policy = tiny_env_state_policy(2, 1.0, force_max=50.0)
     policy.eval()
-    assert policy.force_head is not None
-    policy.force_head = _FlatForce()
+    assert policy.forces.force_head is not None
+    policy.forces.force_head = _FlatForce()
     chunk, n_past = torch.zeros(1, config.horizon, 4), config.n_obs_steps - 1
     moved = {}
     for bound in (0.01, 1e9):
         with configured(policy, **{"guidance.guard_max_step": bound, "guidance.guard_iters": 5}):
-            out = policy._guard_fn([Preference(force_threshold=5.0)], torch.zeros(1, 5))(chunk)
+            out = policy.guidance.costs.guard_fn([Preference(force_threshold=5.0)], torch.zeros(1, 5))(chunk)
         moved[bound] = (out - chunk)[:, n_past:].norm(dim=-1)
     assert (moved[0.01] <= 5 * 0.01 + 1e-5).all() and (moved[0.01] > 0.04).all()
     assert (moved[1e9] > 1.0).all()  # unbounded, the same projection leaves the data entirely
@@ -292,7 +292,7 @@ def test_remembering_a_statement_leaves_the_episodes_sampling_noise_alone(policy
             policy.reset()
             torch.manual_seed(0)
             if stated:
-                policy._stated[0] = Preference(force_threshold=3.0)  # as read from observation.preference
+                policy.retrieval.stated[0] = Preference(force_threshold=3.0)  # as read from observation.preference
             actions[stated] = torch.stack([policy.select_action(o) for _ in range(2 * policy.config.n_action_steps)])
             assert (written() != before) == stated
     torch.testing.assert_close(actions[True], actions[False], rtol=0, atol=0)

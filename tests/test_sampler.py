@@ -251,7 +251,7 @@ def test_auxiliary_losses_leave_the_denoisers_gradients_untouched(force_model):
                          force_position_dims=[0, 1] if force_model == "contact" else None, guidance=GuidanceConfig(
         train_constraint={"regions": [{"kind": "circle", "center": [1, 1], "radius": 1}], "force_threshold": 2}))
     policy = RagDiffPolicy(config, dataset_stats=stats)
-    assert policy.force_head is not None and policy.cg_classifier is not None
+    assert policy.forces.force_head is not None and policy.cg_classifier is not None
     batch = make_batch(config)
     batch["observation.force"] = torch.rand(3, 2, 1)
     batch["action"] = torch.randn(3, config.horizon, 3)
@@ -263,7 +263,7 @@ def test_auxiliary_losses_leave_the_denoisers_gradients_untouched(force_model):
         loss, info = policy.forward(batch)
         if not total:
             torch.manual_seed(0)
-            loss = policy.model.compute_loss(policy._stack_images(batch))
+            loss = policy.model.compute_loss(policy.stack_images(batch))
         loss.backward()
         return {n: p.grad.clone() for n, p in policy.model.named_parameters()}, info
 
@@ -294,25 +294,25 @@ def test_contact_force_model_is_read_at_the_commanded_positions():
     # coordinate itself (both in [0, 5]), whatever the tool's current position.
     config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[1, 0])
     policy = RagDiffPolicy(config, dataset_stats=force_stats(action_lo=-2.0, action_hi=8.0))
-    assert isinstance(policy.force_head, ContactForceModel)
+    assert isinstance(policy.forces.force_head, ContactForceModel)
     head = first_position_head()  # position feature 0 = state dim 1, commanded by action dim 0
-    policy.force_head.net = head
+    policy.forces.force_head.net = head
     commanded = torch.tensor([[[0.5, 4.0, 1.0], [3.0, 0.0, 2.0]]])  # physical, (1, T=2, 3)
     x = policy.stats.normalize(commanded, "action")
     for current in (torch.tensor([-1.0, 1.0]), torch.tensor([0.3, -0.7])):  # normalised state
         state = torch.cat([current, torch.zeros(6)]).view(1, 1, 8)
-        torch.testing.assert_close(policy._force_fn(state)(x), torch.tensor([[0.5, 3.0]]))
+        torch.testing.assert_close(policy.forces.chunk_force(state)(x), torch.tensor([[0.5, 3.0]]))
     # The gradient reaches the commanded coordinate (what value guidance needs) and nothing else.
     x = x.clone().requires_grad_(True)
-    policy._force_fn(torch.zeros(1, 1, 8))(x).sum().backward()
+    policy.forces.chunk_force(torch.zeros(1, 1, 8))(x).sum().backward()
     assert x.grad[..., 0].abs().min() > 0 and x.grad[..., 1:].abs().max() == 0
     # With `guidance.position_dims` the commanded coordinates are those action dimensions.
     config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[1, 0],
                          guidance=GuidanceConfig(position_dims=(2, 1)))
     moved = RagDiffPolicy(config, dataset_stats=force_stats(action_lo=-2.0, action_hi=8.0))
-    moved.force_head.net = head
+    moved.forces.force_head.net = head
     x = moved.stats.normalize(commanded, "action")
-    torch.testing.assert_close(moved._force_fn(torch.zeros(1, 1, 8))(x), torch.tensor([[1.0, 2.0]]))
+    torch.testing.assert_close(moved.forces.chunk_force(torch.zeros(1, 1, 8))(x), torch.tensor([[1.0, 2.0]]))
 
 
 def test_value_cost_applies_the_configured_force_floor():
@@ -324,11 +324,11 @@ def test_value_cost_applies_the_configured_force_floor():
         config = make_config(input_features=FORCE_INPUTS, force_model="contact", force_position_dims=[1, 0],
                              guidance=GuidanceConfig(force_floor=floor))
         policy = RagDiffPolicy(config, dataset_stats=force_stats(action_lo=-2.0, action_hi=8.0))
-        policy.force_head.net = head
+        policy.forces.force_head.net = head
         x = policy.stats.normalize(commanded, "action")
         n_past = config.n_obs_steps - 1
         forces = commanded[0, n_past:, 0]
-        cost = policy._cost_fn([Preference(force_threshold=4.5)], torch.zeros(1, 8))(x)
+        cost = policy.guidance.costs.cost_fn([Preference(force_threshold=4.5)], torch.zeros(1, 8))(x)
         costs[floor] = cost.item()
         expected = force_cost(forces[None], 4.5, floor).item()
         assert cost.item() == pytest.approx(expected)
@@ -342,7 +342,7 @@ def test_aux_lr_puts_the_heads_in_their_own_param_group():
     policy = RagDiffPolicy(config, dataset_stats=force_stats())
     base, heads = config.get_optimizer_preset().build(policy.get_optim_params()).param_groups
     assert (base["lr"], heads["lr"]) == (config.optimizer_lr, 1e-3)
-    head_params = {id(p) for m in (policy.force_head, policy.cg_classifier) for p in m.parameters()}
+    head_params = {id(p) for m in (policy.forces.force_head, policy.cg_classifier) for p in m.parameters()}
     assert {id(p) for p in heads["params"]} == head_params
     assert len(base["params"]) + len(heads["params"]) == len(list(policy.parameters()))
     # None keeps one group at the policy's lr, as before.
@@ -379,14 +379,14 @@ def test_value_term_weights_clip_each_term_on_its_own():
         def forward(self, state, action):
             return 1.0 + 0.1 * action.sum(-1)
 
-    policy.force_head = PressingHard()
+    policy.forces.force_head = PressingHard()
     torch.manual_seed(0)
     pref = Preference.from_dict({"force_threshold": 1.0, "goal": [1.0, 1.0, 1.0],
                                  "regions": [{"kind": "sphere", "center": [2.5, 2.5, 2.5], "radius": 2.0}]})
     state, chunk = torch.zeros(2, 8), torch.rand(2, config.horizon, 3) * 2 - 1
-    terms = [policy._cost_fn([pref, pref], state, only=t)(chunk) for t in ("force", "afford", "goal")]
+    terms = [policy.guidance.costs.cost_fn([pref, pref], state, only=t)(chunk) for t in ("force", "afford", "goal")]
     assert all((t > 0).all() for t in terms)
-    torch.testing.assert_close(sum(terms), policy._cost_fn([pref, pref], state)(chunk))
+    torch.testing.assert_close(sum(terms), policy.guidance.costs.cost_fn([pref, pref], state)(chunk))
     for bad in ({"speed": 1.0}, {"force": -1.0}, {"afford": float("inf")}):
         with pytest.raises(ValueError, match="value_term_weights"):
             GuidanceConfig(value_term_weights=bad).validate()
@@ -505,7 +505,7 @@ def step_guard_policy(**guidance):
                          step_force_model=True, sampler="value",
                          guidance=GuidanceConfig(preference={"force_threshold": 3.0}, **guidance))
     policy = RagDiffPolicy(config, dataset_stats=force_stats()).eval()
-    policy.step_force_head = _OffsetForce()
+    policy.forces.step_force_head = _OffsetForce()
     return config, policy
 
 
@@ -518,12 +518,12 @@ def test_step_guard_projects_each_executed_action_under_the_limit(guarded, fract
     with torch.inference_mode():  # as lerobot-eval runs policies
         policy.reset()
         policy.select_action(obs)
-        policy._step_guard_limits = [(0, 3.0)] if guarded else []  # what chunk_guidance sets for a guard mode
+        policy.guidance.step_guard_limits = [(0, 3.0)] if guarded else []  # what chunk_guidance sets for a guard mode
         policy._queues["action"][0] = torch.zeros(1, 3)  # the next planned action: 2.5 m, far below the tool
         planned = policy._queues["action"][0].clone()
         action = policy.select_action(obs)
-        state = policy._state_features(policy._queued_window())
-        force = policy._step_force_fn(state)
+        state = policy.forces.state_features(policy.queued_window())
+        force = policy.forces.step_force(state)
     assert float(force(planned)) > 3.0  # the plan presses too hard: the check below is not vacuous
     if guarded:  # to the limit, or to the fraction of it that leaves a margin for h_phi's error
         assert 3.0 * fraction - 0.05 <= float(force(action)) <= 3.0 * fraction + 1e-3
@@ -570,10 +570,10 @@ def test_value_guidance_through_h_phi_reads_each_step_from_the_last_commanded_po
     config, policy = step_guard_policy(value_force_model="h_phi")
     state = torch.tensor([[1.0, 1.0] + [0.0] * 6])  # the tool measured at the top of its range
     chunk = torch.tensor([[[0.998] * 3, [0.998] * 3, [0.996] * 3]])
-    force = policy._step_force_chunk_fn(state[:, None])(chunk)[0]
+    force = policy.forces.chunk_step_force(state[:, None])(chunk)[0]
     # step 0: 2 mm below the measured tool; step 1: where step 0 put it; step 2: 2 mm below step 1
     assert torch.allclose(force, torch.tensor([2.0, 0.0, 2.0]), atol=0.1)
-    cost = policy._cost_fn([Preference(force_threshold=1.0)], state, only="force")
+    cost = policy.guidance.costs.cost_fn([Preference(force_threshold=1.0)], state, only="force")
     x0 = torch.ones(1, config.horizon, 3)  # at the tool: h_phi predicts 0 N at every step
     assert float(cost(x0)) == 0.0
     x0[:, config.n_obs_steps] = 0.998  # the first executed step presses 2 N against a limit of 1
@@ -593,7 +593,7 @@ def test_replan_on_predicted_force_replans_at_a_fraction_of_the_limit(fraction):
         policy.select_action(obs)
         left = len(policy._queues["action"])
         policy._queues["action"][0] = torch.full((1, 3), 0.998)  # 2 mm below the tool: 2 N of the 3 allowed
-        assert 1.9 < float(policy._step_force_fn(policy._state_features(policy._queued_window()))(
+        assert 1.9 < float(policy.forces.step_force(policy.forces.state_features(policy.queued_window()))(
             policy._queues["action"][0])) < 2.1
         policy.select_action(obs)
     # under the limit, over half of it: only the margin replans
@@ -607,8 +607,8 @@ def test_h_phi_state_is_built_only_where_a_force_check_reads_it(sampler, monkeyp
     obs = {"observation.state": torch.full((1, 2), 1.0), "observation.environment_state": torch.zeros(1, 6),
            "observation.force": torch.full((1, 1), -1.0)}
     built = []
-    features = policy._state_features
-    monkeypatch.setattr(policy, "_state_features", lambda *a, **k: built.append(1) or features(*a, **k))
+    features = policy.forces.state_features
+    monkeypatch.setattr(policy.forces, "state_features", lambda *a, **k: built.append(1) or features(*a, **k))
     with torch.inference_mode():
         policy.reset()
         policy.select_action(obs)  # plans a chunk

@@ -65,7 +65,7 @@ def state_input(policy, pairs) -> torch.Tensor:
     window = {OBS_STATE: torch.stack([s.normalize(torch.tensor(pairs[k], dtype=torch.float32), OBS_STATE)
                                       for k in (PREVIOUS_STATE, OBS_STATE)], dim=1),
               OBS_ENV_STATE: s.normalize(torch.tensor(pairs[OBS_ENV_STATE], dtype=torch.float32), OBS_ENV_STATE)[:, None]}
-    return policy._step_force_state(window)
+    return policy.forces.step_force_state(window)
 
 
 def pushing_error(policy, pairs) -> float:
@@ -107,7 +107,7 @@ def test_frame_inputs_do_not_change_when_the_scene_is_moved():
 
     def tool_inputs(p):
         action = policy.stats.normalize(torch.tensor(p["action"], dtype=torch.float32), "action")
-        return policy._step_force_inputs(state_input(policy, p), action)[2]
+        return policy.forces.step_force_inputs(state_input(policy, p), action)[2]
 
     here, there = tool_inputs(pairs), tool_inputs(other)
     assert here.shape == (50, 2 * (1 + 1 + 3))  # offset, displacement; both positions and the displacement in the frame
@@ -125,12 +125,12 @@ def test_chunk_steps_read_the_commanded_positions_as_the_tool_and_its_previous_p
             seen.append(tool)
             return tool[..., 0]
 
-    policy.step_force_head = Spy()
+    policy.forces.step_force_head = Spy()
     state = state_input(policy, pairs)[:1, None]  # (1, 1, F): the current observation
     chunk = policy.stats.normalize(torch.tensor([[300.0, 200.0], [310.0, 200.0], [325.0, 204.0]]), "action")[None]
-    policy._step_force_chunk_fn(state)(chunk)
+    policy.forces.chunk_step_force(state)(chunk)
     displacement = seen[0][0, :, 2:4] * 0.01  # back to normalised action units
-    slope = policy._action_unit_slope(chunk)
+    slope = policy.forces.action_unit_slope(chunk)
     x = lambda px: px * float(policy.stats.normalize(torch.tensor([1.0, 1.0]), "action")[0]
                               - policy.stats.normalize(torch.tensor([0.0, 0.0]), "action")[0])
     measured, before = pairs[OBS_STATE][0], pairs[PREVIOUS_STATE][0]
@@ -156,7 +156,7 @@ def test_step_force_inputs_are_checked():
         step_force_predictions(policy, pairs)
     with pytest.raises(ValueError, match=r"must index `observation.environment_state` \(dimension 8\)"):
         fit_step_force_head(policy, pairs, steps=1, progress=False, frame_dims=(0, 1, 8, 9))
-    assert policy.config.step_force_frame_dims is None and policy.step_force_head is None  # left as it was
+    assert policy.config.step_force_frame_dims is None and policy.forces.step_force_head is None  # left as it was
     with pytest.raises(ValueError, match=f"no `{PREVIOUS_STATE}`"):
         fit_step_force_head(policy, {k: v for k, v in pairs.items() if k != PREVIOUS_STATE}, steps=1,
                             progress=False, motion=True)
@@ -165,7 +165,7 @@ def test_step_force_inputs_are_checked():
     batch = {OBS_STATE: torch.zeros(3, 2, 2), OBS_ENV_STATE: torch.zeros(3, 2, 8), OBS_FORCE: torch.zeros(3, 2, 1),
              "action": torch.zeros(3, 8, 2)}
     with pytest.raises(ValueError, match="needs n_obs_steps >= 3"):
-        trained._step_force_loss(batch)
+        trained.forces.step_force_loss(batch)
     set_step_force_inputs(policy, True, (0, 1, 2, 3))
     assert policy.config.step_force_motion and policy.config.step_force_frame_dims == (0, 1, 2, 3)
 

@@ -10,15 +10,16 @@ from tqdm import tqdm
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from ..keys import ANNOTATION_CAREFUL, ANNOTATION_PREFERENCE, OBS_PREFERENCE
 from ..preference_codecs import decode_batch
 from ..preferences import Preference
-from ..recording import load_episode_log
+from ..episode_log import load_episode_log
 from .encoders import make_text_encoder, make_window_encoder
 from .store import PrefMem
 
 # The users' true preferences, as the project's recorder annotates them; else what they stated.
-PREFERENCE_KEYS = ("annotation.preference", "observation.preference")
-CAREFUL_KEY = "annotation.careful"
+PREFERENCE_KEYS = (ANNOTATION_PREFERENCE, OBS_PREFERENCE)
+CAREFUL_KEY = ANNOTATION_CAREFUL
 
 
 def _column(ds: LeRobotDataset, key: str) -> np.ndarray:
@@ -91,7 +92,7 @@ def build_memory(policy, dataset_root: str | Path, repo_id: str, out: str | Path
     task_names = {int(row.task_index): name for name, row in tasks.iterrows()} if hasattr(tasks, "iterrows") else {}
     instructions = [task_names.get(int(t)) for t in task_index]
 
-    encoder = make_window_encoder(cfg.memory, policy)
+    encoder = make_window_encoder(cfg.memory, policy.retrieval)
     windows = {k: torch.from_numpy(v) for k, v in snippets.items() if k != "action"}
     keys = []
     for start in tqdm(range(0, len(anchors), 512), desc="Encoding memory windows", unit="batch"):

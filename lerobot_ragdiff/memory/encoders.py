@@ -65,19 +65,22 @@ def _features(output) -> Tensor:
 
 
 class PolicyEncoder:
-    """Retrieval keys from the frozen base's observation tokenizer (physical-unit windows in)."""
+    """Retrieval keys from the frozen base's observation tokenizer (physical-unit windows in).
+
+    `tokens` is a policy's `Retrieval` (retrieval.py): its `model` and `context_tokens_from_raw`.
+    """
 
     name = "policy"
 
-    def __init__(self, policy):
-        self.policy = policy
-        tokenizer = policy.inference_model.obs_tokenizer  # the weights that tokenise at inference
+    def __init__(self, tokens):
+        self.tokens = tokens
+        tokenizer = tokens.model.obs_tokenizer
         digest = hashlib.sha256()
         for key, value in sorted(tokenizer.state_dict().items()):
             digest.update(key.encode())
             digest.update(value.detach().cpu().float().numpy().tobytes())
         self.fingerprint = digest.hexdigest()[:16]
-        self.dim = policy.config.d_model
+        self.dim = tokens.config.d_model
         self.supports_text = False
 
     @torch.no_grad()
@@ -87,7 +90,7 @@ class PolicyEncoder:
         n = next(iter(windows.values())).shape[0]
         for start in range(0, n, batch_size):
             part = {k: v[start:start + batch_size] for k, v in windows.items()}
-            keys.append(self.key_from_context(self.policy.context_tokens_from_raw(part)))
+            keys.append(self.key_from_context(self.tokens.context_tokens_from_raw(part)))
         return l2_normalize(np.concatenate(keys)) if keys else np.zeros((0, self.dim), np.float32)
 
     @staticmethod
@@ -179,9 +182,10 @@ def minilm_path() -> str | None:
     return None
 
 
-def make_window_encoder(memory_config, policy):
+def make_window_encoder(memory_config, tokens):
+    """The window encoder `memory_config` names; `tokens` is the policy's `Retrieval`, for `encoder=policy`."""
     if memory_config.encoder == "policy":
-        return PolicyEncoder(policy)
+        return PolicyEncoder(tokens)
     return HFImageTextEncoder(memory_config.encoder, memory_config.encoder_name)
 
 

@@ -1,4 +1,4 @@
-"""PrefMem: the preference memory (paper §IV-C, DESIGN §6).
+"""PrefMem: the preference memory (paper §IV-C).
 
 An entry is (key q_i, reference to a frame of a LeRobotDataset, observation window, action snippet,
 preference p_i). On disk a memory is one folder, pushable as a Hub dataset repo:
