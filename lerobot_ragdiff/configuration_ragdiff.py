@@ -9,6 +9,8 @@ policy. The U-Net knobs of the parent (`down_dims`, `kernel_size`, `n_groups`,
 import math
 from dataclasses import dataclass, field
 
+import draccus
+
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
@@ -254,6 +256,24 @@ class MemoryConfig:
         return self.path or self.repo_id
 
 
+USE_EMA_REMOVED = (
+    "`policy.use_ema` was removed: train with LeRobot's EMA, `lerobot-train --ema.type=warmup` (the same "
+    "warm-up, `--ema.power=0.75 --ema.max_decay=0.9999` by default), and evaluate the checkpoint's "
+    "`pretrained_model_ema/` folder, which holds the averaged weights.")
+
+
+class RemovedUseEma:
+    """The type of the removed `use_ema` field: draccus refuses any value given for it, naming its
+    replacement (an error in `__post_init__` would reach the CLI only as "Couldn't instantiate")."""
+
+
+def _refuse_use_ema(value, path):
+    raise ValueError(USE_EMA_REMOVED)
+
+
+draccus.decode.register(RemovedUseEma, _refuse_use_ema)
+
+
 @PreTrainedConfig.register_subclass("ragdiff")
 @dataclass
 class RagDiffConfig(DiffusionConfig):
@@ -333,13 +353,9 @@ class RagDiffConfig(DiffusionConfig):
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
             per mm of commanded height at 2e-4, 0.20 at 1e-3; the sponge is a 0.5 N/mm spring).
-        use_ema: Keep an exponential moving average of the base's weights during training (`update()`,
-            which `lerobot-train` calls after every optimiser step) and sample with it at inference, as
-            Chi et al.'s Diffusion Policy does. The auxiliary heads keep their trained weights. Set to
-            false on a checkpoint trained with it, the policy samples with the trained weights instead.
-        ema_power: Warm-up of the EMA decay, 1 - (1 + step)^-power (Chi et al.: 0.75), so early
-            averages forget the random initialisation quickly.
-        ema_max_decay: Upper bound of that decay (Chi et al.: 0.9999).
+        use_ema: Removed; kept only to name its replacement when passed. LeRobot's own EMA replaces it:
+            `lerobot-train --ema.type=warmup` averages the weights with Chi et al.'s warm-up and writes them
+            to each checkpoint's `pretrained_model_ema/`, the folder to evaluate.
     """
 
     # LeRobot's diffusion mapping leaves `observation.environment_state` un-normalised (no ENV entry);
@@ -388,10 +404,8 @@ class RagDiffConfig(DiffusionConfig):
     aux_loss_weight: float = 1.0
     aux_lr: float | None = None
 
-    # Exponential moving average of the base's weights, sampled from at inference.
-    use_ema: bool = False
-    ema_power: float = 0.75
-    ema_max_decay: float = 0.9999
+    # Removed (LeRobot's `--ema.type` replaces it); any value is refused with that message.
+    use_ema: RemovedUseEma | None = None
 
     # Wrap a LeRobot `diffusion` (U-Net) checkpoint as the frozen base instead of the transformer.
     base_policy_path: str | None = None
@@ -438,12 +452,8 @@ class RagDiffConfig(DiffusionConfig):
         if self.aux_lr is not None and (isinstance(self.aux_lr, bool) or not (
                 isinstance(self.aux_lr, (int, float)) and 0 < self.aux_lr < float("inf"))):
             raise ValueError(f"`aux_lr` must be a positive, finite learning rate or None. Got {self.aux_lr!r}.")
-        if not (isinstance(self.ema_power, (int, float)) and not isinstance(self.ema_power, bool)
-                and 0 < self.ema_power < float("inf")):
-            raise ValueError(f"`ema_power` must be a positive, finite number. Got {self.ema_power!r}.")
-        if not (isinstance(self.ema_max_decay, (int, float)) and not isinstance(self.ema_max_decay, bool)
-                and 0 <= self.ema_max_decay < 1):
-            raise ValueError(f"`ema_max_decay` must be in [0, 1). Got {self.ema_max_decay!r}.")
+        if self.use_ema is not None:
+            raise ValueError(USE_EMA_REMOVED)
         if self.force_model not in FORCE_MODELS:
             raise ValueError(f"`force_model` must be one of {FORCE_MODELS}. Got {self.force_model!r}.")
         dims = self.force_position_dims

@@ -18,7 +18,7 @@ def trained_checkpoint(pusht_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("train") / "run"
     run_cli([str(VENV_BIN / "lerobot-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
              *TINY_POLICY_FLAGS, *TRAIN_FLAGS, f"--output_dir={out}",
-             f"--policy.guidance.train_constraint={REGION_PREFERENCE}", "--policy.use_ema=true"], cwd=root.parent)
+             f"--policy.guidance.train_constraint={REGION_PREFERENCE}", "--ema.type=warmup"], cwd=root.parent)
     return out / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -39,17 +39,38 @@ def test_lerobot_train_writes_a_loadable_checkpoint(trained_checkpoint):
     assert set(weights) == set(state)
     for key, value in weights.items():
         torch.testing.assert_close(state[key], value, rtol=0, atol=0)
-    # lerobot-train calls `update()` after each of its 4 optimiser steps: the average holds all of them,
-    # and is what samples once the policy is in eval mode.
-    assert int(policy.ema_model.n_averaged) == 4
-    assert policy.inference_model is policy.ema_model.module
-    assert any((weights[f"ema_model.module.{k}"] - v).abs().max() > 0 for k, v in policy.model.state_dict().items())
+
+
+@pytest.mark.slow
+def test_lerobot_eval_of_the_ema_folder_samples_with_the_averaged_weights(trained_checkpoint):
+    """`--ema.type` makes lerobot-train write `pretrained_model_ema/` beside `pretrained_model/`; the policy
+    lerobot-eval builds from it (`make_policy` on `--policy.path`) holds the EMA's averages, not the
+    trained weights."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.configs import PushtEnvConfig
+    from lerobot.policies.factory import make_policy
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(trained_checkpoint.parent / "training_state" / "ema_state.safetensors", "pt") as f:
+        assert f.metadata()["num_updates"] == "4"  # one update per optimiser step
+        averages = {name: f.get_tensor(name) for name in f.keys()}  # noqa: SIM118
+    ema_folder = trained_checkpoint.parent / "pretrained_model_ema"
+    policy = make_policy(PreTrainedConfig.from_pretrained(ema_folder),
+                         env_cfg=PushtEnvConfig(obs_type="environment_state_agent_pos"))
+    parameters = dict(policy.named_parameters())
+    assert parameters.keys() == averages.keys()
+    for name, average in averages.items():
+        torch.testing.assert_close(parameters[name].detach().cpu(), average, rtol=0, atol=0)
+    trained = load_file(trained_checkpoint / "model.safetensors")
+    assert any((trained[name] - average).abs().max() > 0 for name, average in averages.items())
 
 
 @pytest.mark.slow
 def test_lerobot_eval_runs_the_checkpoint_on_pusht(trained_checkpoint, tmp_path):
     out = tmp_path / "eval"
-    run_cli([str(VENV_BIN / "lerobot-eval"), f"--policy.path={trained_checkpoint}", "--env.type=pusht",
+    ema_folder = trained_checkpoint.parent / "pretrained_model_ema"  # what an `--ema.type` run is evaluated on
+    run_cli([str(VENV_BIN / "lerobot-eval"), f"--policy.path={ema_folder}", "--env.type=pusht",
              "--env.obs_type=environment_state_agent_pos", "--env.episode_length=12", "--eval.n_episodes=1",
              "--eval.batch_size=1", EVAL_RECORDING, "--policy.device=cpu", f"--output_dir={out}"], cwd=tmp_path)
     info = json.loads((out / "eval_info.json").read_text())

@@ -54,7 +54,7 @@ def test_shapes_and_all_parameters_train(cameras, layout):
     policy.eval()
     chunk = policy.predict_action_chunk(make_batch(config))
     assert chunk.shape == (3, config.n_action_steps, 3)
-    tokens = policy.model.context_tokens(policy._stack_images(make_batch(config)))
+    tokens = policy.model.context_tokens(policy.stack_images(make_batch(config)))
     per_step = 1 if layout == "per_step" else 2 + cameras
     assert tokens.shape == (3, config.n_obs_steps * per_step, config.d_model)
 
@@ -161,35 +161,35 @@ def test_save_load_round_trip(tmp_path):
     torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_weight_average_follows_diffusers_ema_schedule():
+def test_lerobot_warmup_ema_is_chi_et_al_schedule():
+    """`--ema.type=warmup` with its defaults averages as diffusers' EMAModel with Chi et al.'s settings."""
     from diffusers.training_utils import EMAModel
-
-    from lerobot_ragdiff.ema import WeightAverage
+    from lerobot.optim.ema import EMA, WarmupEMAConfig
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(), torch.nn.Linear(4, 2))
-    # Chi et al.'s settings of diffusers' EMAModel, the reference the schedule must match.
     reference = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
                          inv_gamma=1.0, power=0.75)
-    average = WeightAverage(net, power=0.75, max_decay=0.9999)
-    assert not any(p.requires_grad for p in average.parameters())
+    average = EMA(net, WarmupEMAConfig())
     for _ in range(30):
         with torch.no_grad():
             for p in net.parameters():
                 p.add_(torch.randn_like(p))
         reference.step(net.parameters())
-        average.update_parameters(net)
-    for want, got, trained in zip(reference.shadow_params, average.module.parameters(), net.parameters(), strict=True):
-        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
-        assert (got - trained).abs().max() > 0.1  # an average, not a copy of the last weights
+        average.step(net)
+    for want, (name, trained) in zip(reference.shadow_params, net.named_parameters(), strict=True):
+        torch.testing.assert_close(average.averages[name], want, rtol=0, atol=1e-6)
+        assert (average.averages[name] - trained).abs().max() > 0.1  # an average, not a copy of the last weights
 
 
-def test_ema_policy_samples_with_the_average_in_eval_mode_and_saves_it(tmp_path):
-    config = make_config(use_ema=True)
+def test_lerobot_ema_weights_are_what_a_saved_ema_checkpoint_samples_with(tmp_path):
+    """LeRobot's EMA averages every trainable weight of the policy (no copy of its own outside them), and the
+    folder saved with the averages swapped in (as `pretrained_model_ema/`) samples with them."""
+    from lerobot.optim.ema import EMA, WarmupEMAConfig
+
+    config = make_config()
     policy = RagDiffPolicy(config).train()
-    optimised = {id(p) for p in policy.get_optim_params()}  # one group: no `aux_lr` here
-    assert not optimised & {id(p) for p in policy.ema_model.parameters()}
-    assert policy.inference_model is policy.model  # nothing averaged yet
+    ema = EMA(policy, WarmupEMAConfig())
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
     batch = make_batch(config)
     batch[ACT] = torch.randn(3, config.horizon, 3)
@@ -199,33 +199,33 @@ def test_ema_policy_samples_with_the_average_in_eval_mode_and_saves_it(tmp_path)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        policy.update()
-    assert int(policy.ema_model.n_averaged) == 3
-    assert policy.inference_model is policy.model  # training mode: the trained weights
+        ema.step(policy)
     policy.eval()
-    assert policy.inference_model is policy.ema_model.module
-    # Run-time overrides of the config reach the averaged copy that samples (it shares the config).
-    assert policy.ema_model.module.config is policy.config
-    policy.config.guidance.attn_scale = 0.25
-    assert policy.inference_model.config.guidance.attn_scale == 0.25
-    policy.config.use_ema = False  # a run-time override: evaluate the trained weights of the checkpoint
-    assert policy.inference_model is policy.model
-    policy.config.use_ema = True
     window = make_batch(config)
     torch.manual_seed(0)
-    averaged = policy.predict_action_chunk(window)
-    torch.manual_seed(0)
-    trained = policy.model.sample_chunk(policy._window(window), ChunkGuidance(), "dp")
-    start = config.n_obs_steps - 1
-    assert (averaged - trained[:, start : start + config.n_action_steps]).abs().max() > 1e-4
-
-    policy.save_pretrained(tmp_path)
+    trained = policy.predict_action_chunk(window)
+    with ema.average_parameters(policy):
+        torch.manual_seed(0)
+        averaged = policy.predict_action_chunk(window)
+        policy.save_pretrained(tmp_path)
+    assert (averaged - trained).abs().max() > 1e-4
     loaded = RagDiffPolicy.from_pretrained(tmp_path).eval()
-    assert int(loaded.ema_model.n_averaged) == 3
-    for key, value in policy.state_dict().items():
-        torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0, equal_nan=True)  # unset stats: NaN
+    for name, value in loaded.named_parameters():
+        torch.testing.assert_close(value, ema.averages[name], rtol=0, atol=0)
     torch.manual_seed(0)
     torch.testing.assert_close(loaded.predict_action_chunk(window), averaged, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("value", ["true", "false"])
+def test_use_ema_is_refused_naming_lerobots_ema(value):
+    """However it is given, on the command line (as `lerobot-train` parses it) or in Python."""
+    import draccus
+
+    wanted = r"use_ema` was removed.*--ema\.type=warmup.*pretrained_model_ema"
+    with pytest.raises(draccus.utils.DecodingError, match=wanted):
+        draccus.parse(RagDiffConfig, args=[f"--use_ema={value}", "--device=cpu"])
+    with pytest.raises(ValueError, match=wanted):
+        make_config(use_ema=value == "true")
 
 
 def test_prompt_training_uses_a_neighbour_of_another_episode_and_masks_the_rest():
@@ -278,9 +278,6 @@ def test_prompt_training_uses_a_neighbour_of_another_episode_and_masks_the_rest(
         ({"prompt_training": 1.5}, "prompt_training"),
         ({"prompt_training": -0.1}, "prompt_training"),
         ({"obs_encoder_layers": -1}, "obs_encoder_layers"),
-        ({"ema_power": 0.0}, "ema_power"),
-        ({"ema_max_decay": 1.0}, "ema_max_decay"),
-        ({"ema_max_decay": float("nan")}, "ema_max_decay"),
     ],
 )
 def test_validation_names_the_bad_field(overrides, field):
