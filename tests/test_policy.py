@@ -293,3 +293,20 @@ def test_registered_under_policy_type():
     assert get_policy_class("ragdiff") is RagDiffPolicy
     pre, post = make_pre_post_processors(make_config())
     assert pre is not None and post is not None
+
+
+def test_checkpoints_saved_before_the_force_models_had_their_module_load():
+    """The embedded demo checkpoint names g_phi's weights `force_head.*` (now `forces.force_head.*`)."""
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    import lerobot_ragdiff
+
+    checkpoint = Path(lerobot_ragdiff.__file__).parent / "demo_assets" / "checkpoint"
+    saved = load_file(checkpoint / "model.safetensors")
+    assert any(k.startswith("force_head.") for k in saved)
+    state = RagDiffPolicy.from_pretrained(checkpoint).state_dict()
+    for key, value in saved.items():
+        key = f"forces.{key}" if key.startswith("force_head.") else key
+        torch.testing.assert_close(state[key], value, rtol=0, atol=0)
