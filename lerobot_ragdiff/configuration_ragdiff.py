@@ -262,16 +262,26 @@ USE_EMA_REMOVED = (
     "`pretrained_model_ema/` folder, which holds the averaged weights.")
 
 
-class RemovedUseEma:
-    """The type of the removed `use_ema` field: draccus refuses any value given for it, naming its
-    replacement (an error in `__post_init__` would reach the CLI only as "Couldn't instantiate")."""
+class RemovedEmaSetting:
+    """The type of `use_ema`, `ema_power` and `ema_max_decay`, removed with the project's own EMA.
+
+    Checkpoints saved before the removal hold them at their defaults (`false`, 0.75, 0.9999): those are read
+    as unset, so the checkpoints load. Any other value (`--policy.use_ema=true`, a checkpoint trained with
+    it, another warm-up) is refused naming LeRobot's `--ema.type` (draccus gives a flag's and a file's value
+    alike; an error in `__post_init__` would reach the CLI only as "Couldn't instantiate").
+    """
+
+    OLD_DEFAULTS = (False, 0.75, 0.9999)
 
 
-def _refuse_use_ema(value, path):
-    raise ValueError(USE_EMA_REMOVED)
+def _decode_removed_ema_setting(value, path):
+    if isinstance(value, str) or not any(value is d or (type(d) is float and value == d)
+                                         for d in RemovedEmaSetting.OLD_DEFAULTS):
+        raise ValueError(USE_EMA_REMOVED)
+    return None
 
 
-draccus.decode.register(RemovedUseEma, _refuse_use_ema)
+draccus.decode.register(RemovedEmaSetting, _decode_removed_ema_setting)
 
 
 @PreTrainedConfig.register_subclass("ragdiff")
@@ -353,9 +363,9 @@ class RagDiffConfig(DiffusionConfig):
             None (default): the policy's `optimizer_lr`. At the denoiser's rate a contact model stays
             nearly flat where the force rises steeply at a surface (ShelfCleaning, 2,000 steps: 0.035 N
             per mm of commanded height at 2e-4, 0.20 at 1e-3; the sponge is a 0.5 N/mm spring).
-        use_ema: Removed; kept only to name its replacement when passed. LeRobot's own EMA replaces it:
-            `lerobot-train --ema.type=warmup` averages the weights with Chi et al.'s warm-up and writes them
-            to each checkpoint's `pretrained_model_ema/`, the folder to evaluate.
+        use_ema, ema_power, ema_max_decay: Removed; LeRobot's own EMA replaces them: `lerobot-train
+            --ema.type=warmup` averages the weights with Chi et al.'s warm-up and writes them to each
+            checkpoint's `pretrained_model_ema/`, the folder to evaluate.
     """
 
     # LeRobot's diffusion mapping leaves `observation.environment_state` un-normalised (no ENV entry);
@@ -404,8 +414,11 @@ class RagDiffConfig(DiffusionConfig):
     aux_loss_weight: float = 1.0
     aux_lr: float | None = None
 
-    # Removed (LeRobot's `--ema.type` replaces it); any value is refused with that message.
-    use_ema: RemovedUseEma | None = None
+    # Removed with the project's own EMA (LeRobot's `--ema.type` replaces it): kept so that passing them
+    # names the replacement and that checkpoints saved before still load.
+    use_ema: RemovedEmaSetting | None = None
+    ema_power: RemovedEmaSetting | None = None
+    ema_max_decay: RemovedEmaSetting | None = None
 
     # Wrap a LeRobot `diffusion` (U-Net) checkpoint as the frozen base instead of the transformer.
     base_policy_path: str | None = None
@@ -452,7 +465,7 @@ class RagDiffConfig(DiffusionConfig):
         if self.aux_lr is not None and (isinstance(self.aux_lr, bool) or not (
                 isinstance(self.aux_lr, (int, float)) and 0 < self.aux_lr < float("inf"))):
             raise ValueError(f"`aux_lr` must be a positive, finite learning rate or None. Got {self.aux_lr!r}.")
-        if self.use_ema is not None:
+        if any(value is not None for value in (self.use_ema, self.ema_power, self.ema_max_decay)):
             raise ValueError(USE_EMA_REMOVED)
         if self.force_model not in FORCE_MODELS:
             raise ValueError(f"`force_model` must be one of {FORCE_MODELS}. Got {self.force_model!r}.")

@@ -216,16 +216,38 @@ def test_lerobot_ema_weights_are_what_a_saved_ema_checkpoint_samples_with(tmp_pa
     torch.testing.assert_close(loaded.predict_action_chunk(window), averaged, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("value", ["true", "false"])
-def test_use_ema_is_refused_naming_lerobots_ema(value):
-    """However it is given, on the command line (as `lerobot-train` parses it) or in Python."""
+@pytest.mark.parametrize("flag", ["--use_ema=true", "--ema_power=0.5", "--ema_max_decay=0.99"])
+def test_the_removed_ema_flags_are_refused_naming_lerobots_ema(flag):
+    """On the command line (as `lerobot-train` parses `--policy.*`) and in Python."""
     import draccus
 
     wanted = r"use_ema` was removed.*--ema\.type=warmup.*pretrained_model_ema"
     with pytest.raises(draccus.utils.DecodingError, match=wanted):
-        draccus.parse(RagDiffConfig, args=[f"--use_ema={value}", "--device=cpu"])
+        draccus.parse(RagDiffConfig, args=[flag, "--device=cpu"])
+    name, value = flag[2:].split("=")
     with pytest.raises(ValueError, match=wanted):
-        make_config(use_ema=value == "true")
+        make_config(**{name: float(value) if name != "use_ema" else value == "true"})
+
+
+def test_a_config_saved_before_the_ema_removal_loads_unless_it_trained_with_ema(tmp_path):
+    import json
+
+    import draccus
+
+    policy = RagDiffPolicy(make_config())
+    policy.config.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    saved.pop("type")
+    for trained_with_ema in (False, True):
+        legacy = tmp_path / f"legacy_{trained_with_ema}.json"
+        legacy.write_text(json.dumps(saved | {"use_ema": trained_with_ema, "ema_power": 0.75, "ema_max_decay": 0.9999}))
+        with draccus.config_type("json"):
+            if trained_with_ema:
+                with pytest.raises(draccus.utils.DecodingError, match=r"--ema\.type=warmup"):
+                    draccus.parse(RagDiffConfig, legacy, args=[])
+            else:
+                config = draccus.parse(RagDiffConfig, legacy, args=[])
+                assert (config.use_ema, config.ema_power, config.ema_max_decay) == (None, None, None)
 
 
 def test_prompt_training_uses_a_neighbour_of_another_episode_and_masks_the_rest():
