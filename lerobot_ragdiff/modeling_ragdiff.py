@@ -215,7 +215,7 @@ class RagDiffPolicy(PreTrainedPolicy):
             return ChunkGuidance()
         if context is None:
             context = self.model.context_tokens(window)
-        retrieved = self.retrieval.retrieve(window, tasks, context)
+        retrieved = self.retrieve(window, tasks, context)
         guidance = self.guidance.for_chunk(window, context, None if retrieved is None else retrieved["preferences"],
                                            self.retrieval.stated)
         if "attn" in terms:
