@@ -9,6 +9,8 @@ policy. The U-Net knobs of the parent (`down_dims`, `kernel_size`, `n_groups`,
 import math
 from dataclasses import dataclass, field
 
+import draccus
+
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
@@ -252,6 +254,34 @@ class MemoryConfig:
         return self.path or self.repo_id
 
 
+USE_EMA_REMOVED = (
+    "`policy.use_ema` was removed: train with LeRobot's EMA, `lerobot-train --ema.type=warmup` (the same "
+    "warm-up, `--ema.power=0.75 --ema.max_decay=0.9999` by default), and evaluate the checkpoint's "
+    "`pretrained_model_ema/` folder, which holds the averaged weights.")
+
+
+class RemovedEmaSetting:
+    """The type of `use_ema`, `ema_power` and `ema_max_decay`, removed with the project's own EMA.
+
+    Checkpoints saved before the removal hold them at their defaults (`false`, 0.75, 0.9999): those are read
+    as unset, so the checkpoints load. Any other value (`--policy.use_ema=true`, a checkpoint trained with
+    it, another warm-up) is refused naming LeRobot's `--ema.type` (draccus gives a flag's and a file's value
+    alike; an error in `__post_init__` would reach the CLI only as "Couldn't instantiate").
+    """
+
+    OLD_DEFAULTS = (False, 0.75, 0.9999)
+
+
+def _decode_removed_ema_setting(value, path):
+    if isinstance(value, str) or not any(value is d or (type(d) is float and value == d)
+                                         for d in RemovedEmaSetting.OLD_DEFAULTS):
+        raise ValueError(USE_EMA_REMOVED)
+    return None
+
+
+draccus.decode.register(RemovedEmaSetting, _decode_removed_ema_setting)
+
+
 @PreTrainedConfig.register_subclass("ragdiff")
 @dataclass
 class RagDiffConfig(DiffusionConfig):
@@ -330,13 +360,9 @@ class RagDiffConfig(DiffusionConfig):
             recipe, test or doc changes it from the default.
         aux_loss_weight: Weight of the auxiliary heads' losses beside the denoiser's in the training loss.
             Experimental: no recipe, test or doc changes it from the default.
-        use_ema: Keep an exponential moving average of the base's weights during training (`update()`,
-            which `lerobot-train` calls after every optimiser step) and sample with it at inference, as
-            Chi et al.'s Diffusion Policy does. The auxiliary heads keep their trained weights. Set to
-            false on a checkpoint trained with it, the policy samples with the trained weights instead.
-        ema_power: Warm-up of the EMA decay, 1 - (1 + step)^-power (Chi et al.: 0.75), so early
-            averages forget the random initialisation quickly.
-        ema_max_decay: Upper bound of that decay (Chi et al.: 0.9999).
+        use_ema, ema_power, ema_max_decay: Removed; LeRobot's own EMA replaces them: `lerobot-train
+            --ema.type=warmup` averages the weights with Chi et al.'s warm-up and writes them to each
+            checkpoint's `pretrained_model_ema/`, the folder to evaluate.
     """
 
     # LeRobot's diffusion mapping leaves `observation.environment_state` un-normalised (no ENV entry);
@@ -385,10 +411,11 @@ class RagDiffConfig(DiffusionConfig):
     aux_loss_weight: float = 1.0
     aux_lr: float | None = None
 
-    # Exponential moving average of the base's weights, sampled from at inference.
-    use_ema: bool = False
-    ema_power: float = 0.75
-    ema_max_decay: float = 0.9999
+    # Removed with the project's own EMA (LeRobot's `--ema.type` replaces it): kept so that passing them
+    # names the replacement and that checkpoints saved before still load.
+    use_ema: RemovedEmaSetting | None = None
+    ema_power: RemovedEmaSetting | None = None
+    ema_max_decay: RemovedEmaSetting | None = None
 
     # Wrap a LeRobot `diffusion` (U-Net) checkpoint as the frozen base instead of the transformer.
     base_policy_path: str | None = None
@@ -435,12 +462,8 @@ class RagDiffConfig(DiffusionConfig):
         if self.aux_lr is not None and (isinstance(self.aux_lr, bool) or not (
                 isinstance(self.aux_lr, (int, float)) and 0 < self.aux_lr < float("inf"))):
             raise ValueError(f"`aux_lr` must be a positive, finite learning rate or None. Got {self.aux_lr!r}.")
-        if not (isinstance(self.ema_power, (int, float)) and not isinstance(self.ema_power, bool)
-                and 0 < self.ema_power < float("inf")):
-            raise ValueError(f"`ema_power` must be a positive, finite number. Got {self.ema_power!r}.")
-        if not (isinstance(self.ema_max_decay, (int, float)) and not isinstance(self.ema_max_decay, bool)
-                and 0 <= self.ema_max_decay < 1):
-            raise ValueError(f"`ema_max_decay` must be in [0, 1). Got {self.ema_max_decay!r}.")
+        if any(value is not None for value in (self.use_ema, self.ema_power, self.ema_max_decay)):
+            raise ValueError(USE_EMA_REMOVED)
         if self.force_model not in FORCE_MODELS:
             raise ValueError(f"`force_model` must be one of {FORCE_MODELS}. Got {self.force_model!r}.")
         dims = self.force_position_dims
