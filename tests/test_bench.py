@@ -421,16 +421,16 @@ def test_a_pipeline_refuses_a_folder_built_with_another_budget(tmp_path):
 
 
 def test_a_pipeline_refuses_a_stage_built_with_other_settings_of_its_budget(tmp_path):
-    from lerobot_ragdiff.bench.pipeline import TaskPipeline
+    from lerobot_ragdiff.bench.pipeline import STAGES, TaskPipeline
 
     built = TaskPipeline("Serving-v0", BUDGETS["smoke"], tmp_path)
     built.dir.mkdir(parents=True)
     for stage in ("record", "train"):
-        built._once(built._done(stage), lambda: None, recipe=built.recipe(stage))
-    assert json.loads(built._done("train").read_text()) == {
+        built.markers.run_once(built.markers.path(stage), lambda: None, recipe=built.recipe(stage))
+    assert json.loads(built.markers.path("train").read_text()) == {
         "budget": "smoke", "steps": 40, "batch_size": 16, "policy_flags": json.loads(json.dumps(policy_flags("Serving-v0"))),
         "guidance": {}}
-    built._check_budget()  # the same budget: every finished stage is its own
+    built.markers.check(STAGES, built.recipe)  # the same budget: every finished stage is its own
     longer = TaskPipeline("Serving-v0", dataclasses.replace(BUDGETS["smoke"], train_steps=80), tmp_path)
     with pytest.raises(ValueError, match=r"train stage was built with other settings .*steps 40 \(now 80\)"):
         longer.run()
@@ -440,9 +440,9 @@ def test_a_pipeline_refuses_a_stage_built_with_other_settings_of_its_budget(tmp_
     given = TaskPipeline("Serving-v0", BUDGETS["smoke"], tmp_path, checkpoint=tmp_path / "ckpt")
     with pytest.raises(ValueError, match=r"train stage .*given None \(now '.*ckpt'\)"):
         given.run()
-    assert json.loads(built._done("record").read_text())["demos"] == 4  # nothing of it is touched
-    built._done("train").write_text("smoke\n")  # a marker of before the recipes names only its budget
-    longer._check_budget()
+    assert json.loads(built.markers.path("record").read_text())["demos"] == 4  # nothing of it is touched
+    built.markers.path("train").write_text("smoke\n")  # a marker that names only its budget
+    longer.markers.check(STAGES, longer.recipe)
 
 
 def test_caregiving_codec_decodes_the_choice():

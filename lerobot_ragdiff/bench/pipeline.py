@@ -21,6 +21,7 @@ from lerobot.utils.constants import PRETRAINED_MODEL_DIR, PRETRAINED_MODEL_EMA_D
 
 from ..modeling_ragdiff import OBS_FORCE
 from ..recording import ANNOTATION_EXECUTED, EPISODE_LOG, write_merged_log
+from .stages import StageMarkers
 from .tasks import (DAGGER_RECORDERS, DEMO_FRAMES_AFTER_SUCCESS, FORCE_FIT_TASKS, LANGUAGE_TASK, STEP_FIT_SEED,
                     STEP_FIT_TASKS, TASK_GUIDANCE, Budget, dagger_seed, env_flags, eval_sampling, make_env_config,
                     policy_flags, task_slug, train_flags)
@@ -108,6 +109,7 @@ class TaskPipeline:
         self.repo_id = f"local/bench_{task_slug(task).lower()}"
         self.given_dataset, self.given_checkpoint = dataset_root, checkpoint
         self.logs = self.dir / "logs"
+        self.markers = StageMarkers(self.dir, budget.name)
 
     @property
     def dataset_root(self) -> Path:
@@ -167,23 +169,13 @@ class TaskPipeline:
     def memory_root(self) -> Path:
         return self.dir / "prefmem"
 
-    def _done(self, stage: str) -> Path:
-        return self.dir / f".{stage}.done"
-
     def run(self, progress=None) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        self._check_budget()
+        self.markers.check(STAGES, self.recipe)
         for stage in STAGES:
             if progress is not None:
                 progress.set_postfix_str(f"{task_slug(self.task)}: {stage}")
-            self._once(self._done(stage), getattr(self, f"_{stage}"), recipe=self.recipe(stage))
-
-    def _once(self, marker: Path, step, *args, recipe: dict | None = None) -> None:
-        """Run `step(*args)` unless `marker` says it finished; the marker names the budget and the
-        stage's recipe (`recipe`), so a later budget that would build it otherwise is refused."""
-        if not marker.exists():
-            step(*args)
-            marker.write_text(json.dumps({"budget": self.budget.name, **(recipe or {})}) + "\n")
+            self.markers.run_once(self.markers.path(stage), getattr(self, f"_{stage}"), recipe=self.recipe(stage))
 
     def recipe(self, stage: str) -> dict:
         """What of the budget (and of a given dataset or checkpoint) shapes `stage`'s result."""
@@ -205,32 +197,6 @@ class TaskPipeline:
         if given.get(stage) is not None:  # nothing of the budget's was built: the given one is the result
             return {"given": str(given[stage])}
         return recipes[stage]
-
-    def _check_budget(self) -> None:
-        """A finished stage built otherwise than this budget would build it (another budget, or the same
-        budget's sizes since changed: its marker records them) is refused rather than built on: a smoke
-        checkpoint evaluated under the full budget, or a 24,000-step base under a 48,000-step budget."""
-        for stage in STAGES:
-            marker = self._done(stage)
-            if not marker.exists():
-                continue
-            text = marker.read_text().strip()
-            try:
-                made = json.loads(text)
-            except json.JSONDecodeError:  # a marker of before the recipes: the budget's name ("ok": none)
-                made = {"budget": text}
-            if not isinstance(made, dict):
-                made = {"budget": text}
-            name = made.pop("budget", None)
-            if name not in ("ok", self.budget.name):
-                raise ValueError(f"{self.dir} was built with the {name!r} budget ({marker.name}); give "
-                                 f"another --output_dir, or delete that folder, to run the {self.budget.name!r} budget")
-            if made and made != (wanted := json.loads(json.dumps(self.recipe(stage)))):
-                changed = ", ".join(f"{key} {made.get(key)!r} (now {wanted.get(key)!r})"
-                                    for key in sorted(made.keys() | wanted.keys()) if made.get(key) != wanted.get(key))
-                raise ValueError(f"{self.dir}'s {stage} stage was built with other settings of the "
-                                 f"{self.budget.name!r} budget ({marker.name}): {changed}. Give another "
-                                 f"--output_dir, or delete that folder, to build it with these settings")
 
     def _record(self) -> None:
         if self.given_dataset is not None:
@@ -305,7 +271,7 @@ class TaskPipeline:
         for iteration in range(1, self.dagger_iterations + 1):
             folder = self._iteration_dir(iteration)
             for name, step in (("relabel", self._relabel), ("aggregate", self._aggregate), ("train", self._train)):
-                self._once(folder / f".{name}.done", step, iteration)
+                self.markers.run_once(folder / f".{name}.done", step, iteration)
 
     def _relabel(self, iteration: int) -> None:
         """Iteration `iteration`'s rollouts of the previous base, labelled by the expert, in
