@@ -93,20 +93,20 @@ def test_memory_cli_and_lerobot_eval_in_every_sampler_mode(trained_checkpoint, p
     repo_id, root = pusht_dataset
     memory = tmp_path / "prefmem"
     run_cli([str(VENV_BIN / "lerobot-ragdiff-memory"), "build", f"--policy.path={trained_checkpoint}",
-             f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--out={memory}", "--stride=5"], cwd=tmp_path)
+             f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={memory}", "--stride=5"], cwd=tmp_path)
 
     def inspect() -> dict:
         capsys.readouterr()
-        memory_cli.main(["inspect", f"--path={memory}"])
+        memory_cli.main(["inspect", f"--memory.path={memory}"])
         return json.loads(capsys.readouterr().out)
 
     summary = inspect()
     assert summary["entries"] == 3 * 6 and summary["encoder"] == "policy"
-    memory_cli.main(["update", f"--path={memory}", "--entry=0,1", '--preference={"force_threshold": 4}'])
+    memory_cli.main(["update", f"--memory.path={memory}", "--entry=[0,1]", '--preference={"force_threshold": 4}'])
     summary = inspect()
     assert summary["updated_entries"] == 2 and summary["with_force_threshold"] == 2
     with pytest.raises(SystemExit) as bad:
-        memory_cli.main(["update", f"--path={memory}", "--entry=0", '--preference={"force_threshold": -4}'])
+        memory_cli.main(["update", f"--memory.path={memory}", "--entry=[0]", '--preference={"force_threshold": -4}'])
     assert "force_threshold must be a positive" in str(bad.value.code)
     assert inspect() == summary  # the rejected update stored nothing
 

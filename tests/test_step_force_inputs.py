@@ -2,6 +2,7 @@
 and its positions in a pushed object's frame (`step_force_frame_dims`)."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_ragdiff.force_fit import (PREVIOUS_STATE, fit_step_force_head, set_step_force_inputs,
                                        step_force_predictions)
 from lerobot_ragdiff.modeling_ragdiff import OBS_ENV_STATE, OBS_FORCE, OBS_STATE, RagDiffPolicy
-from lerobot_ragdiff.scripts import fit_force
+from lerobot_ragdiff.scripts import cli, fit_force
 from test_policy import make_config
 
 PLANAR = {OBS_STATE: PolicyFeature(FeatureType.STATE, (2,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (8,)),
@@ -171,13 +172,16 @@ def test_step_force_inputs_are_checked():
 
 
 def test_cli_flags_are_parsed_and_checked(tmp_path, capsys):
-    args = fit_force._parser().parse_args(["--policy.path=x", "--output_dir=y", "--rollouts=2", "--env.task=t",
-                                           "--step_force_motion=True", "--step_force_frame_dims=[0, 1, 2, 3]"])
-    assert args.step_force_motion is True and args.step_force_frame_dims == (0, 1, 2, 3)
-    for flag in ("--step_force_motion=maybe", "--step_force_frame_dims=0,a"):
-        with pytest.raises(SystemExit):
-            fit_force._parser().parse_args(["--policy.path=x", "--output_dir=y", flag])
-        assert "expected" in capsys.readouterr().err
+    cfg = cli.parse(fit_force.FitForceConfig, ["--policy.path=x", "--output_dir=y", "--rollouts=2", "--env.task=t",
+                                                "--step_force_motion=true", "--step_force_frame_dims=[0, 1, 2, 3]"],
+                    fit_force.PROG)
+    assert cfg.step_force_motion is True and cfg.step_force_frame_dims == (0, 1, 2, 3) and cfg.env.task == "t"
+    for flag, message in (("--step_force_motion=maybe", "step_force_motion"),
+                          ("--step_force_frame_dims=[0,a]", "step_force_frame_dims"),
+                          ("--step_force_frame_dims=0,1", "is now `--step_force_frame_dims=[0,1]`"),
+                          ("--step_force_motion", "is now `--step_force_motion=true`")):
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            fit_force.main(["--policy.path=x", "--output_dir=y", flag])
     pairs = pushing_pairs(n=20)
     planar_policy(pairs).save_pretrained(tmp_path / "ckpt")
     with pytest.raises(SystemExit, match="shape h_phi, which `--rollouts` fits"):

@@ -390,7 +390,7 @@ class TaskPipeline:
         shutil.rmtree(self.memory_root, ignore_errors=True)  # a build killed halfway
         args = [str(BIN / "lerobot-ragdiff-memory"), "build", f"--policy.path={self.checkpoint}",
                 f"--dataset.repo_id={self.repo_id}", f"--dataset.root={self.dataset_root}",
-                f"--out={self.memory_root}", "--stride=4", "--only_careful", "--no_copy_dataset"]
+                f"--output_dir={self.memory_root}", "--stride=4", "--only_careful=true", "--copy_dataset=false"]
         if self.task == LANGUAGE_TASK:
             args.append("--memory.text_encoder=minilm")  # instruction keys for guidance by language
         run_logged(args, self.logs / "memory.log", f"building PrefMem for {self.task}")

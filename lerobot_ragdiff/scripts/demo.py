@@ -11,19 +11,20 @@ update rule), and in the next episode, where nothing is stated, the policy recal
 demonstrations, train with the unchanged `lerobot-train`, build the memory.
 """
 
-import argparse
 import json
 import os
 import shutil
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from lerobot_ragdiff.bench.pipeline import StageError, run_logged
 from lerobot_ragdiff.figures import pyplot, save_figure
+from lerobot_ragdiff.scripts import cli
 
 ASSETS = Path(__file__).resolve().parents[1] / "demo_assets"
 BIN = Path(sys.executable).parent
@@ -57,8 +58,8 @@ def regenerate_assets(assets: Path, work: Path, episodes: int, steps: int) -> No
           "--seed=0", "--trackio.enable=false", f"--output_dir={train}"], work / "train.log")
     checkpoint = train / "checkpoints" / "last" / "pretrained_model"
     _run([str(BIN / "lerobot-ragdiff-memory"), "build", f"--policy.path={checkpoint}",
-          "--dataset.repo_id=local/demo_pusht_constrained", f"--dataset.root={data}", f"--out={work / 'prefmem'}",
-          "--stride=4", "--only_careful"], work / "memory.log")
+          "--dataset.repo_id=local/demo_pusht_constrained", f"--dataset.root={data}", f"--output_dir={work / 'prefmem'}",
+          "--stride=4", "--only_careful=true"], work / "memory.log")
     shutil.rmtree(assets, ignore_errors=True)
     assets.mkdir(parents=True)
     shutil.copytree(checkpoint, assets / "checkpoint", ignore=shutil.ignore_patterns("train_config.json"))
@@ -189,16 +190,23 @@ def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> 
     imageio.mimsave(out / "dp_vs_ragdiff.gif", frames[::2], duration=0.1)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--train", default="false", choices=["true", "false"])
-    parser.add_argument("--assets", type=Path, default=ASSETS)
-    parser.add_argument("--output_dir", type=Path, default=Path("outputs/demo"))
-    parser.add_argument("--episodes", type=int, default=6, help="evaluation episodes per sampler mode")
-    parser.add_argument("--max_steps", type=int, default=200)
-    parser.add_argument("--train_episodes", type=int, default=40)
-    parser.add_argument("--train_steps", type=int, default=3000)
-    args = parser.parse_args()
+@dataclass
+class DemoConfig:
+    # Regenerate the embedded checkpoint and memory first (record, lerobot-train, build PrefMem).
+    train: bool = False
+    # Folder of the checkpoint and memory the demo evaluates.
+    assets: str = str(ASSETS)
+    output_dir: str = "outputs/demo"
+    # Evaluation episodes per sampler mode.
+    episodes: int = 6
+    max_steps: int = 200
+    # Demonstrations recorded and training steps taken by `--train=true`.
+    train_episodes: int = 40
+    train_steps: int = 3000
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = cli.parse(DemoConfig, cli.argv(argv), "lerobot_ragdiff.scripts.demo")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
 
@@ -206,17 +214,17 @@ def main() -> None:
     # stall badly when other processes share the cores (seen here: 17x slower episodes).
     torch.set_num_threads(1)
     start = time.time()
-    out = args.output_dir
+    out, assets = Path(cfg.output_dir), Path(cfg.assets)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    if args.train == "true":
-        regenerate_assets(args.assets, out / "train_work", args.train_episodes, args.train_steps)
-    if not (args.assets / "checkpoint" / "model.safetensors").is_file():
-        sys.exit(f"[demo] no embedded default at {args.assets}; run `make demo TRAIN=1` to build it")
+    if cfg.train:
+        regenerate_assets(assets, out / "train_work", cfg.train_episodes, cfg.train_steps)
+    if not (assets / "checkpoint" / "model.safetensors").is_file():
+        sys.exit(f"[demo] no embedded default at {assets}; run `make demo TRAIN=1` to build it")
 
-    shutil.copytree(args.assets / "prefmem", out / "prefmem_eval")  # never modify the shipped memory
-    seeds = list(range(100, 100 + args.episodes))
-    results = evaluate_modes(args.assets, out / "prefmem_eval", seeds, args.max_steps)
+    shutil.copytree(assets / "prefmem", out / "prefmem_eval")  # never modify the shipped memory
+    seeds = list(range(100, 100 + cfg.episodes))
+    results = evaluate_modes(assets, out / "prefmem_eval", seeds, cfg.max_steps)
     print("\n| sampler | success | force violation rate | afford violation rate |\n|---|---|---|---|")
     for mode, r in results.items():
         a = r["aggregate"]
@@ -224,7 +232,7 @@ def main() -> None:
               f"{a['force_violation_rate']['mean']:.3f} ± {a['force_violation_rate']['std']:.3f} | "
               f"{a['afford_violation_rate']['mean']:.3f} ± {a['afford_violation_rate']['std']:.3f} |")
     with tempfile.TemporaryDirectory() as tmp:
-        recall = recall_demo(args.assets, Path(tmp), seeds[0], args.max_steps)
+        recall = recall_demo(assets, Path(tmp), seeds[0], cfg.max_steps)
     kept, fresh = recall["with memory updates"], recall["memory without the update"]
     print(f"\n[demo] memory: trial 1, the user lowers the force limit to 4500 at step 40 and says so "
           f"(memory updated at steps {kept['trial1']['memory_updates']}).")
@@ -232,7 +240,7 @@ def main() -> None:
           f"{100 * kept['trial2_recalls_new_limit']:.0f} % of its chunks; force violation rate "
           f"{kept['trial2']['force_violation_rate']:.3f} with the remembered update vs "
           f"{fresh['trial2']['force_violation_rate']:.3f} with a memory that never heard it.")
-    plots(results, out, args.assets, seeds[0], args.max_steps)
+    plots(results, out, assets, seeds[0], cfg.max_steps)
     report = {"modes": {m: r["aggregate"] | {"episodes": [e.summary() for e in r["episodes"]]}
                         for m, r in results.items()}, "recall": recall, "seconds": time.time() - start}
     (out / "results.json").write_text(json.dumps(report, indent=2, default=float))

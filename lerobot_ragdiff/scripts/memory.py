@@ -1,72 +1,164 @@
 """`lerobot-ragdiff-memory {build,inspect,update,push,pull}`: manage a PrefMem.
 
-    lerobot-ragdiff-memory build --policy.path=CKPT --dataset.repo_id=R --dataset.root=D --out=MEM [--stride=4]
+    lerobot-ragdiff-memory build --policy.path=CKPT --dataset.repo_id=R --dataset.root=D --output_dir=MEM
+        [--stride=4] [--episodes="[0,1,2]"] [--only_careful=true] [--copy_dataset=false]
         [--memory.encoder=policy|clip|siglip --memory.encoder_name=ID_OR_PATH --memory.text_encoder=ID|minilm]
-    lerobot-ragdiff-memory inspect --path=MEM
-    lerobot-ragdiff-memory update --path=MEM --entry=3,7 --preference='{"force_threshold": 5}'
-    lerobot-ragdiff-memory push --path=MEM --repo_id=user/my_prefmem
+        [--memory.index=...] [--preference_codec=auto] [--preference_key=COLUMN]
+    lerobot-ragdiff-memory inspect --memory.path=MEM
+    lerobot-ragdiff-memory update --memory.path=MEM --entry="[3,7]" --preference='{"force_threshold": 5}'
+    lerobot-ragdiff-memory push --memory.path=MEM --repo_id=user/my_prefmem [--private=true]
     lerobot-ragdiff-memory pull --repo_id=user/my_prefmem [--revision=main]
+
+The first word picks the subcommand; its flags follow LeRobot's `--key=value` style (draccus), and
+`lerobot-ragdiff-memory <subcommand> --help` lists them.
 """
 
-import argparse
 import json
-import sys
 from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from lerobot_ragdiff.scripts import cli
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lerobot-ragdiff-memory", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
-    b = sub.add_parser("build", help="build a memory from LeRobotDataset episodes")
-    b.add_argument("--policy.path", dest="policy_path", required=True)
-    b.add_argument("--dataset.repo_id", dest="repo_id", required=True)
-    b.add_argument("--dataset.root", dest="root", required=True)
-    b.add_argument("--out", required=True)
-    b.add_argument("--stride", type=int, default=4)
-    b.add_argument("--episodes", default=None, help="comma-separated episode indices (default: all)")
-    b.add_argument("--memory.encoder", dest="encoder", default=None)
-    b.add_argument("--memory.encoder_name", dest="encoder_name", default=None)
-    b.add_argument("--memory.text_encoder", dest="text_encoder", default=None)
-    b.add_argument("--memory.index", dest="index", default=None)
-    b.add_argument("--preference_codec", default="auto")
-    b.add_argument("--preference_key", default=None,
-                   help="column of the preference vectors (default: annotation.preference, else observation.preference)")
-    b.add_argument("--only_careful", action="store_true", help="keep only demonstrations that respected their user")
-    b.add_argument("--no_copy_dataset", action="store_true", help="do not copy the dataset into the memory")
-    i = sub.add_parser("inspect", help="summarise a memory")
-    i.add_argument("--path", required=True)
-    u = sub.add_parser("update", help="overwrite the preference of given entries")
-    u.add_argument("--path", required=True)
-    u.add_argument("--entry", required=True, help="comma-separated entry indices")
-    u.add_argument("--preference", required=True, help="a preference as JSON")
-    p = sub.add_parser("push", help="upload a memory as a Hub dataset repo")
-    p.add_argument("--path", required=True)
-    p.add_argument("--repo_id", required=True)
-    p.add_argument("--private", action="store_true")
-    g = sub.add_parser("pull", help="download a memory from the Hub and print its local path")
-    g.add_argument("--repo_id", required=True)
-    g.add_argument("--revision", default=None)
-    return parser
+PROG = "lerobot-ragdiff-memory"
+RENAMED = cli.RENAMED_FLAGS | {"--path": "--memory.path", "--no_copy_dataset": "--copy_dataset=false"}
 
 
-def cmd_build(args) -> None:
+@dataclass
+class PolicyPathConfig:
+    # A ragdiff checkpoint (`pretrained_model` folder).
+    path: str | None = None
+
+
+@dataclass
+class DatasetConfig:
+    repo_id: str | None = None
+    # Local folder of the LeRobotDataset.
+    root: str | None = None
+
+
+@dataclass
+class EncoderOverrides:
+    """Overrides of the checkpoint's `memory` config for the memory being built (default: the checkpoint's)."""
+
+    # policy | clip | siglip
+    encoder: str | None = None
+    # Hub id or local folder of the clip/siglip model.
+    encoder_name: str | None = None
+    # Hub id or local folder of the instruction encoder, or minilm.
+    text_encoder: str | None = None
+    # The FAISS index kind.
+    index: str | None = None
+
+
+@dataclass
+class MemoryPathConfig:
+    # Local folder of a memory (written by `lerobot-ragdiff-memory build`).
+    path: str | None = None
+
+
+@dataclass
+class BuildConfig:
+    """Build a memory from LeRobotDataset episodes."""
+
+    policy: PolicyPathConfig = field(default_factory=PolicyPathConfig)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    # Folder of the new memory.
+    output_dir: str | None = None
+    # One entry every `stride` frames.
+    stride: int = 4
+    # Episode indices to take (default: all).
+    episodes: list[int] | None = None
+    memory: EncoderOverrides = field(default_factory=EncoderOverrides)
+    preference_codec: str = "auto"
+    # Column of the preference vectors (default: annotation.preference, else observation.preference).
+    preference_key: str | None = None
+    # Keep only demonstrations that respected their user.
+    only_careful: bool = False
+    # Copy the dataset into the memory (a memory without it cannot be pushed on its own).
+    copy_dataset: bool = True
+
+    def validate(self) -> None:
+        _require(self, "policy.path", "dataset.repo_id", "dataset.root", "output_dir")
+
+
+@dataclass
+class InspectConfig:
+    """Summarise a memory."""
+
+    memory: MemoryPathConfig = field(default_factory=MemoryPathConfig)
+
+    def validate(self) -> None:
+        _require(self, "memory.path")
+
+
+@dataclass
+class UpdateConfig:
+    """Merge a preference into given entries."""
+
+    memory: MemoryPathConfig = field(default_factory=MemoryPathConfig)
+    # Entry indices.
+    entry: list[int] | None = None
+    # The preference, e.g. {"force_threshold": 5}.
+    preference: dict[str, Any] | None = None
+
+    def validate(self) -> None:
+        _require(self, "memory.path", "entry", "preference")
+
+
+@dataclass
+class PushConfig:
+    """Upload a memory as a Hub dataset repo."""
+
+    memory: MemoryPathConfig = field(default_factory=MemoryPathConfig)
+    repo_id: str | None = None
+    private: bool = False
+
+    def validate(self) -> None:
+        _require(self, "memory.path", "repo_id")
+
+
+@dataclass
+class PullConfig:
+    """Download a memory from the Hub and print its local path."""
+
+    repo_id: str | None = None
+    revision: str | None = None
+
+    def validate(self) -> None:
+        _require(self, "repo_id")
+
+
+SUBCOMMANDS = {"build": BuildConfig, "inspect": InspectConfig, "update": UpdateConfig, "push": PushConfig,
+               "pull": PullConfig}
+
+
+def _require(cfg, *names: str) -> None:
+    for name in names:
+        value = cfg
+        for part in name.split("."):
+            value = getattr(value, part)
+        if value is None:
+            raise ValueError(f"`--{name}` is required.")
+
+
+def cmd_build(cfg: BuildConfig) -> None:
     from lerobot_ragdiff.memory.build import build_memory
     from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
 
-    policy = RagDiffPolicy.from_pretrained(args.policy_path).eval()
+    policy = RagDiffPolicy.from_pretrained(cfg.policy.path).eval()
     for name in ("encoder", "encoder_name", "text_encoder", "index"):
-        if getattr(args, name) is not None:
-            setattr(policy.config.memory, name, getattr(args, name))
+        if getattr(cfg.memory, name) is not None:
+            setattr(policy.config.memory, name, getattr(cfg.memory, name))
     policy.config.memory.validate()
-    episodes = [int(e) for e in args.episodes.split(",")] if args.episodes else None
-    memory = build_memory(policy, args.root, args.repo_id, args.out, stride=args.stride, episodes=episodes,
-                          copy_dataset=not args.no_copy_dataset, preference_codec=args.preference_codec,
-                          preference_key=args.preference_key, only_careful=args.only_careful)
+    memory = build_memory(policy, cfg.dataset.root, cfg.dataset.repo_id, cfg.output_dir, stride=cfg.stride,
+                          episodes=cfg.episodes, copy_dataset=cfg.copy_dataset,
+                          preference_codec=cfg.preference_codec, preference_key=cfg.preference_key,
+                          only_careful=cfg.only_careful)
     print(f"Built a memory of {len(memory)} entries (encoder {memory.manifest['encoder']}, dim {memory.dim}) "
-          f"at {args.out}")
+          f"at {cfg.output_dir}")
 
 
 def summary(memory) -> dict:
@@ -111,43 +203,48 @@ def nearest_similarities(memory, sample: int = 256) -> dict[str, np.ndarray]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = _parser().parse_args(argv)
-    from lerobot_ragdiff.memory.store import PrefMemError, PrefMem
+    args = cli.argv(argv)
+    if not args or args[0] not in SUBCOMMANDS:
+        hint = "" if not args or args[0].startswith("-") else f" Got {args[0]!r}."
+        raise cli.CLIError(PROG, f"the first word picks the subcommand: one of {', '.join(SUBCOMMANDS)}.{hint}")
+    command = args[0]
+    cfg = cli.parse(SUBCOMMANDS[command], args[1:], f"{PROG} {command}", RENAMED)
+    from lerobot_ragdiff.memory.store import PrefMem, PrefMemError
     from lerobot_ragdiff.preferences import Preference
 
     try:
-        if args.command == "build":
-            cmd_build(args)
-        elif args.command == "inspect":
-            print(json.dumps(summary(PrefMem.load(args.path)), indent=2))
-        elif args.command == "update":
-            memory = PrefMem.load(args.path)
-            preference = Preference.from_json(args.preference)
-            indices = [int(e) for e in args.entry.split(",")]
-            for i in indices:
+        cfg.validate()
+        if command == "build":
+            cmd_build(cfg)
+        elif command == "inspect":
+            print(json.dumps(summary(PrefMem.load(cfg.memory.path)), indent=2))
+        elif command == "update":
+            memory = PrefMem.load(cfg.memory.path)
+            preference = Preference.from_dict(cfg.preference)
+            for i in cfg.entry:
                 if not 0 <= i < len(memory):
                     raise PrefMemError(f"Entry {i} does not exist (the memory has {len(memory)} entries)")
-            for i in indices:
+            for i in cfg.entry:
                 memory.preferences[i] = memory.preferences[i].merged_with(preference)
                 memory.entries[i]["preference"] = memory.preferences[i].to_dict()
                 memory.entries[i]["updated"] = True
             memory.save()
-            print(f"Updated entries {indices}")
-        elif args.command == "push":
-            print(PrefMem.load(args.path).push_to_hub(args.repo_id, private=args.private or None))
-        elif args.command == "pull":
+            print(f"Updated entries {cfg.entry}")
+        elif command == "push":
+            print(PrefMem.load(cfg.memory.path).push_to_hub(cfg.repo_id, private=cfg.private or None))
+        elif command == "pull":
             from huggingface_hub import snapshot_download
             from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
             try:
-                folder = snapshot_download(repo_id=args.repo_id, repo_type="dataset", revision=args.revision)
+                folder = snapshot_download(repo_id=cfg.repo_id, repo_type="dataset", revision=cfg.revision)
             except (HfHubHTTPError, LocalEntryNotFoundError) as err:  # not on the Hub, or offline and not cached
-                raise PrefMemError(f"Cannot fetch the dataset repo {args.repo_id!r}"
-                                   f"{f' at {args.revision!r}' if args.revision else ''}: {err}") from err
+                raise PrefMemError(f"Cannot fetch the dataset repo {cfg.repo_id!r}"
+                                   f"{f' at {cfg.revision!r}' if cfg.revision else ''}: {err}") from err
             PrefMem.load(folder)  # validate what was downloaded
             print(folder)
     except (PrefMemError, ValueError, FileExistsError) as err:
-        sys.exit(f"lerobot-ragdiff-memory {args.command}: error: {err}")
+        raise cli.CLIError(f"{PROG} {command}", str(err)) from None
 
 
 if __name__ == "__main__":

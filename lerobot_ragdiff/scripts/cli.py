@@ -1,0 +1,86 @@
+"""Command-line parsing shared by the project's CLIs: draccus dataclass configs, LeRobot's flag style.
+
+`parse` does what LeRobot's `lerobot.configs.parser.wrap` does for one config class (a `DecodingError`
+becomes one error line, not a traceback) on an explicit argument list, so a CLI with subcommands can
+pick the config class from its first word and tests can call `main(argv)`. Flags of the project's
+earlier argparse CLIs are refused with the flag that replaced them.
+"""
+
+import dataclasses
+import sys
+from collections.abc import Sequence
+from typing import TypeVar
+
+import draccus
+from draccus.utils import DecodingError
+
+T = TypeVar("T")
+
+# Flags of LeRobot's CLIs that earlier project CLIs spelled otherwise.
+RENAMED_FLAGS = {
+    "--out": "--output_dir",
+    "--checkpoint": "--policy.path",
+    "--dataset_root": "--dataset.root",
+}
+
+
+class CLIError(SystemExit):
+    """Exit with one line `<prog>: error: <message>` (a SystemExit: no traceback)."""
+
+    def __init__(self, prog: str, message: str):
+        super().__init__(f"{prog}: error: {message}")
+
+
+def renamed_flag_error(args: Sequence[str], config_class: type, renamed: dict[str, str]) -> str | None:
+    """The message for the first flag of `args` in an earlier CLI's form, or None.
+
+    Forms refused: a flag in `renamed` (old name -> new flag), a bare boolean flag (`--x` where draccus
+    takes `--x=true`), and a comma-separated list where draccus takes `[a,b]`."""
+    fields = _leaf_fields(config_class)
+    for arg in args:
+        if not arg.startswith("--"):
+            continue
+        name, has_value, value = arg.partition("=")
+        if name in renamed:
+            return f"`{name}` is now `{renamed[name]}`"
+        kind = fields.get(name[2:])
+        if kind == "bool" and not has_value:
+            return f"`{name}` is now `{name}=true`"
+        if kind == "sequence" and has_value and not value.lstrip().startswith("["):
+            return f"`{arg}` is now `{name}=[{value}]`"
+    return None
+
+
+def parse(config_class: type[T], args: Sequence[str], prog: str, renamed: dict[str, str] | None = None) -> T:
+    """`args` parsed into `config_class` by draccus; an old flag or a value draccus cannot decode exits
+    with one line naming the problem."""
+    renamed = RENAMED_FLAGS if renamed is None else renamed
+    message = renamed_flag_error(args, config_class, renamed)
+    if message is not None:
+        raise CLIError(prog, message)
+    try:
+        return draccus.parse(config_class=config_class, args=list(args))
+    except DecodingError as err:
+        raise CLIError(prog, str(err).replace("\n", " ")) from None
+
+
+def argv(args: Sequence[str] | None) -> list[str]:
+    return list(sys.argv[1:] if args is None else args)
+
+
+def _leaf_fields(config_class: type, prefix: str = "") -> dict[str, str]:
+    """Dotted field names of a dataclass config -> "bool", "sequence" or "other"."""
+    out = {}
+    for f in dataclasses.fields(config_class):
+        kind = f.type if not isinstance(f.type, str) else None
+        if dataclasses.is_dataclass(kind):
+            out |= _leaf_fields(kind, f"{prefix}{f.name}.")
+            continue
+        text = str(f.type)
+        if f.type is bool or text == "bool":
+            out[prefix + f.name] = "bool"
+        elif text.startswith(("list[", "tuple[")) or "list[" in text or "tuple[" in text:
+            out[prefix + f.name] = "sequence"
+        else:
+            out[prefix + f.name] = "other"
+    return out
