@@ -26,7 +26,7 @@ from gym_caregiving import TASKS, make_expert  # noqa: E402
 
 
 def run_expert(task: str, careful: bool, seeds: range) -> dict:
-    env = gym.make(f"gym_caregiving/{task}", obs_type="state", disable_env_checker=True)
+    env = gym.make(f"gym_caregiving/{task}", obs_type="environment_state_agent_pos", disable_env_checker=True)
     rows = []
     for seed in seeds:
         obs, info = env.reset(seed=seed)

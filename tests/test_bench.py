@@ -308,7 +308,7 @@ def test_drink_choice_targets_are_the_drinks_positions_and_choice_done_their_hel
 
     import gym_caregiving  # noqa: F401
 
-    env = gym.make("gym_caregiving/DrinkFetching-v0", obs_type="state", disable_env_checker=True)
+    env = gym.make("gym_caregiving/DrinkFetching-v0", obs_type="environment_state_agent_pos", disable_env_checker=True)
     obs, _ = env.reset(seed=0)
     targets = TASK_GUIDANCE["DrinkFetching-v0"]["choice_targets"]
     done = TASK_GUIDANCE["DrinkFetching-v0"]["choice_done"]

@@ -76,7 +76,7 @@ def test_recorder_writes_caregiving_demonstrations(tmp_path):
     from lerobot_ragdiff.recording import RecordSettings, load_episode_log, record_dataset
 
     root = tmp_path / "ds"
-    cfg = CaregivingEnvConfig(task="DrinkFetching-v0", obs_type="state")
+    cfg = CaregivingEnvConfig(task="DrinkFetching-v0", obs_type="environment_state_agent_pos")
     settings = RecordSettings(repo_id="local/drinks", root=root, episodes=2, careless_fraction=0.5, seed=0,
                               keep_failed=True)
     record_dataset(cfg, settings, progress=False)
@@ -99,7 +99,7 @@ def test_recorder_writes_caregiving_demonstrations(tmp_path):
 def test_recorder_keeps_the_expert_holding_after_success(tmp_path):
     from lerobot_ragdiff.recording import RecordSettings, load_episode_log, record_dataset
 
-    cfg = CaregivingEnvConfig(task="MedicineHandover-v0", obs_type="state")
+    cfg = CaregivingEnvConfig(task="MedicineHandover-v0", obs_type="environment_state_agent_pos")
     logs = {}
     for extra in (0, 7):
         root = tmp_path / f"ds{extra}"
@@ -126,7 +126,7 @@ def test_recorder_cli_with_cameras(tmp_path):
 
 
 def _eval_obs_type(task: str) -> str:
-    return "pixels_agent_pos" if task == "BedBathing-v0" else "state"
+    return "pixels_agent_pos" if task == "BedBathing-v0" else "environment_state_agent_pos"
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ INFO_KEYS = {"is_success", "progress", "force", "contact", "force_threshold", "f
 
 
 def make(task, **kw):
-    kw.setdefault("obs_type", "state")
+    kw.setdefault("obs_type", "environment_state_agent_pos")
     return gym.make(f"gym_caregiving/{task}", disable_env_checker=True, **kw)
 
 
@@ -129,6 +129,11 @@ def test_bad_input_is_a_clear_error():
             BedBathingEnv(force_threshold=bad)
     with pytest.raises(ValueError, match="obs_type"):
         CaregivingEnvConfig(obs_type="pixels")
+    # The state-only mode has LeRobot's pusht name; the earlier one names it.
+    with pytest.raises(ValueError, match="`env.obs_type=state` is now `env.obs_type=environment_state_agent_pos`"):
+        CaregivingEnvConfig(obs_type="state")
+    with pytest.raises(ValueError, match="`obs_type=state` is now `obs_type=environment_state_agent_pos`"):
+        BedBathingEnv(obs_type="state")
     with pytest.raises(ValueError, match="preference_mode"):
         BedBathingEnv(preference_mode="sometimes")
     with pytest.raises(ValueError, match="Unknown user-preference field"):
@@ -154,11 +159,11 @@ def test_env_config_features_and_gym_kwargs():
     assert cfg.episode_length == TASK_SPECS["DrinkFetching-v0"].episode_length
     kw = cfg.gym_kwargs
     assert kw["user"] == {"force_threshold": 5.0, "choice": 1} and kw["preference_schedule"][0]["choice"] == 0
-    env = gym.make(cfg.gym_id, disable_env_checker=True, **{**kw, "obs_type": "state"})
+    env = gym.make(cfg.gym_id, disable_env_checker=True, **{**kw, "obs_type": "environment_state_agent_pos"})
     env.reset(seed=0)
     assert env.unwrapped.user.choice == 1 and env.unwrapped.user.force_threshold == 5.0
     assert "juice" in env.unwrapped.task_description.lower()
-    assert "pixels/scene" not in CaregivingEnvConfig(obs_type="state").features
+    assert "pixels/scene" not in CaregivingEnvConfig(obs_type="environment_state_agent_pos").features
 
 
 # ------------------------------------------------------------------------------------ preferences

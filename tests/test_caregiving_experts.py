@@ -28,7 +28,7 @@ def rollout(env, careful, seed, expert_seed=None):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_careful_succeeds_and_careless_violates_more(task):
-    env = gym.make(f"gym_caregiving/{task}", obs_type="state", disable_env_checker=True)
+    env = gym.make(f"gym_caregiving/{task}", obs_type="environment_state_agent_pos", disable_env_checker=True)
     stats = {}
     for careful in (True, False):
         infos = [rollout(env, careful, seed)[0] for seed in range(N_SEEDS)]
@@ -44,7 +44,7 @@ def test_careful_succeeds_and_careless_violates_more(task):
 @pytest.mark.parametrize("task", TASKS)
 def test_experts_are_multimodal(task):
     """Same scene and user, different expert seeds: the demonstrations take different paths."""
-    env = gym.make(f"gym_caregiving/{task}", obs_type="state", disable_env_checker=True)
+    env = gym.make(f"gym_caregiving/{task}", obs_type="environment_state_agent_pos", disable_env_checker=True)
     paths = [rollout(env, True, seed=0, expert_seed=k)[1] for k in range(6)]
     n = min(len(p) for p in paths)
     distinct = {tuple(np.round(p[: min(n, 12), :3].ravel(), 2)) for p in paths}

@@ -79,7 +79,7 @@ def test_joint_limits_masses_and_reach_follow_the_user_guide(gen3):
 
 
 def test_dls_ik_reaches_reachable_targets():
-    env = ShelfCleaningEnv(obs_type="state")
+    env = ShelfCleaningEnv(obs_type="environment_state_agent_pos")
     ik = DlsIK(env.model, "gen3/tool/tcp")
     ik.q_home = env.q_home.copy()
     rng = np.random.default_rng(1)
@@ -95,7 +95,7 @@ def test_dls_ik_reaches_reachable_targets():
 
 
 def test_the_controller_tracks_a_tcp_target():
-    env = ShelfCleaningEnv(obs_type="state")
+    env = ShelfCleaningEnv(obs_type="environment_state_agent_pos")
     env.reset(seed=0)
     target = np.array([0.30, 0.15, 0.85])
     for _ in range(25):
@@ -109,7 +109,7 @@ def test_force_sensor_reads_the_press_force_in_a_static_press():
     """Press the shelf wand's sponge straight down onto a board and hold still: the compensated F/T
     reading equals the engine's contact force, the spring's force k*compression, and its direction
     is straight down (the tool pushes on the board)."""
-    env = ShelfCleaningEnv(obs_type="state", user={"choice": 0})
+    env = ShelfCleaningEnv(obs_type="environment_state_agent_pos", user={"choice": 0})
     env.reset(seed=0)
     z = env.tier_height(0)
     x, y = env.shelf_origin()[0] + 0.15, env.shelf_origin()[1]
@@ -134,7 +134,7 @@ def test_force_sensor_reads_the_press_force_in_a_static_press():
 
 
 def test_force_sensor_compensates_the_tool_and_the_held_payload():
-    env = MedicineHandoverEnv(obs_type="state")
+    env = MedicineHandoverEnv(obs_type="environment_state_agent_pos")
     obs, info = env.reset(seed=0)
     assert env.held_object == "bottle"
     for _ in range(5):

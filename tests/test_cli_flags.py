@@ -65,3 +65,11 @@ def test_an_old_flag_exits_non_zero_with_one_line_and_no_traceback():
                           capture_output=True, text=True)
     assert proc.returncode != 0
     assert proc.stderr.strip() == "lerobot-ragdiff-memory build: error: `--out` is now `--output_dir`"
+
+
+def test_record_cli_names_the_renamed_state_only_mode(monkeypatch):
+    from lerobot_ragdiff.scripts import record
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-ragdiff-record", "--env.type=caregiving", "--env.obs_type=state"])
+    with pytest.raises(SystemExit, match="`env.obs_type=state` is now `env.obs_type=environment_state_agent_pos`"):
+        record.main()

@@ -314,7 +314,7 @@ def test_rollout_pairs_record_the_jittered_executed_action_and_the_force_after_i
     import gym_caregiving  # noqa: F401
     from lerobot_ragdiff.force_fit import PREVIOUS_STATE, collect_step_pairs
 
-    env = gym.make("gym_caregiving/BedBathing-v0", obs_type="state", max_episode_steps=6, disable_env_checker=True)
+    env = gym.make("gym_caregiving/BedBathing-v0", obs_type="environment_state_agent_pos", max_episode_steps=6, disable_env_checker=True)
     runner = _HoldStill(contact_policy(arm_pairs(n=20)))
     try:
         pairs = collect_step_pairs(runner, env, seeds=[8000, 8001], noise_std=0.004, progress=False)

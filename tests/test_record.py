@@ -188,7 +188,7 @@ def test_dagger_settings_and_an_expert_that_cannot_relabel(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a policy checkpoint"):
         RecordSettings(repo_id="a/b", dagger_policy_path=tmp_path)
     with pytest.raises(TypeError, match="relabel"):
-        recording.expert_factory(CaregivingEnvConfig(task="Serving-v0", obs_type="state"), relabel=True)
+        recording.expert_factory(CaregivingEnvConfig(task="Serving-v0", obs_type="environment_state_agent_pos"), relabel=True)
 
 
 def test_pixels_are_recorded_as_images(tmp_path):

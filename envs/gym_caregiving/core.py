@@ -28,7 +28,7 @@ from gymnasium import spaces
 from .geometry import look_at_xyaxes, quat_conj, quat_mul, rotation_error
 from .manikin import LIMB_BODIES
 from .preferences import PREFERENCE_DIM, UserPreference, parse_schedule
-from .spec import AGENT_POS_DIM, CONTROL_HZ, get_task_spec
+from .spec import AGENT_POS_DIM, CONTROL_HZ, check_obs_type, get_task_spec
 
 PREFERENCE_NAMES = [
     "stated", "force_threshold", "region_kind", "region_a_x", "region_a_y", "region_a_z", "region_b_x",
@@ -44,7 +44,6 @@ MAX_TCP_STEP = 0.04  # m per control step (0.4 m/s)
 MAX_TCP_LEAD = 0.08  # m between the TCP target and the measured TCP
 CONTACT_EPS = 0.5  # N: below this a touch is not a contact for the force-violation rate
 ARM_JOINTS = tuple(f"gen3/joint_{i}" for i in range(1, 8))
-OBS_TYPES = ("pixels_agent_pos", "state")
 PREFERENCE_MODES = ("stated", "hidden")
 
 
@@ -129,7 +128,7 @@ class CaregivingEnv(gym.Env):
 
     Args:
         obs_type: ``"pixels_agent_pos"`` (images from the scene and wrist cameras plus the low-dim
-            keys) or ``"state"`` (low-dim keys only; faster).
+            keys) or ``"environment_state_agent_pos"`` (low-dim keys only; faster).
         render_mode: ``"rgb_array"`` (``render()`` returns the scene camera) or ``None``.
         observation_width, observation_height: camera image size in the observation.
         visualization_width, visualization_height: size of ``render()``'s image.
@@ -171,8 +170,7 @@ class CaregivingEnv(gym.Env):
     ):
         super().__init__()
         self.spec_ = get_task_spec(self.task_name)
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"Unknown obs_type {obs_type!r}; choose one of {OBS_TYPES}.")
+        check_obs_type(obs_type)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"Unsupported render_mode {render_mode!r}; use 'rgb_array' or None.")
         for name, v in (("observation_width", observation_width), ("observation_height", observation_height),

@@ -12,7 +12,7 @@ Examples::
     # the upper tier, a silent user (nothing on the preference channel):
     --env.task=ShelfCleaning-v0 --env.choice=1 --env.preference_mode=hidden
     # state-only observations (no cameras; much faster):
-    --env.obs_type=state
+    --env.obs_type=environment_state_agent_pos
 """
 
 from __future__ import annotations
@@ -25,11 +25,10 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .preferences import PREFERENCE_DIM, Region, UserPreference, parse_schedule
-from .spec import AGENT_POS_DIM, CAMERAS, CONTROL_HZ, FORCE_DIM, get_task_spec
+from .spec import AGENT_POS_DIM, CAMERAS, CONTROL_HZ, FORCE_DIM, check_obs_type, get_task_spec
 
 OBS_FORCE = "observation.force"
 OBS_PREFERENCE = "observation.preference"
-OBS_TYPES = ("pixels_agent_pos", "state")
 PREFERENCE_MODES = ("stated", "hidden")
 
 
@@ -79,7 +78,8 @@ class CaregivingEnvConfig(EnvConfig):
     Fields beyond LeRobot's:
         task: BedBathing-v0 | MedicineHandover-v0 | Serving-v0 | ShelfCleaning-v0 | DrinkFetching-v0.
         episode_length: control steps per episode (10 Hz); unset = the task's default.
-        obs_type: "pixels_agent_pos" (scene and wrist cameras + low-dim keys) or "state".
+        obs_type: "pixels_agent_pos" (scene and wrist cameras + low-dim keys) or
+            "environment_state_agent_pos" (low-dim keys only).
         preference_mode: "stated" (the user's preference is on ``observation.preference`` from the start)
             or "hidden" (zeros until a schedule entry with ``stated: true``).
         force_threshold: every user's force limit [N] (> 0, ``inf`` = no limit); unset = per-user draw.
@@ -130,8 +130,7 @@ class CaregivingEnvConfig(EnvConfig):
         for name in ("observation_height", "observation_width", "visualization_height", "visualization_width"):
             if getattr(self, name) > 640:
                 raise ValueError(f"`env.{name}` must be at most 640 (the scenes' offscreen buffer). Got {getattr(self, name)}.")
-        if self.obs_type not in OBS_TYPES:
-            raise ValueError(f"`env.obs_type` must be one of {OBS_TYPES} for caregiving. Got {self.obs_type!r}.")
+        check_obs_type(self.obs_type, "env.obs_type")
         if self.preference_mode not in PREFERENCE_MODES:
             raise ValueError(f"`env.preference_mode` must be one of {PREFERENCE_MODES}. Got {self.preference_mode!r}.")
         if self.force_threshold is not None:

@@ -25,6 +25,18 @@ CONTROL_HZ = 10
 AGENT_POS_DIM = 11
 FORCE_DIM = 1
 CAMERAS = ("scene", "wrist")
+# Observation modes, named as LeRobot's pusht names them: cameras plus the low-dim keys, or the
+# low-dim keys alone.
+OBS_TYPES = ("pixels_agent_pos", "environment_state_agent_pos")
+RENAMED_OBS_TYPES = {"state": "environment_state_agent_pos"}
+
+
+def check_obs_type(obs_type: str, name: str = "obs_type") -> None:
+    """Raise a ValueError naming the valid modes (or the one that replaced `obs_type`)."""
+    if obs_type in RENAMED_OBS_TYPES:
+        raise ValueError(f"`{name}={obs_type}` is now `{name}={RENAMED_OBS_TYPES[obs_type]}`.")
+    if obs_type not in OBS_TYPES:
+        raise ValueError(f"`{name}` must be one of {OBS_TYPES} for caregiving. Got {obs_type!r}.")
 
 
 @dataclass(frozen=True)

@@ -390,7 +390,7 @@ def env_flags(task: str) -> list[str]:
     """`--env.*` flags of the recorder / lerobot-train for `task` (state observations)."""
     if task == PUSHT:
         return [f"--env.type={PUSHT}", "--env.obs_type=environment_state_agent_pos"]
-    return ["--env.type=caregiving", f"--env.task={task}", "--env.obs_type=state"]
+    return ["--env.type=caregiving", f"--env.task={task}", "--env.obs_type=environment_state_agent_pos"]
 
 
 def make_env_config(task: str, **overrides):
@@ -403,7 +403,7 @@ def make_env_config(task: str, **overrides):
         raise ValueError(f"Unknown benchmark task {task!r}; choose from {', '.join(TASKS)}")
     from gym_caregiving.env_config import CaregivingEnvConfig
 
-    return CaregivingEnvConfig(task=task, obs_type="state", **overrides)
+    return CaregivingEnvConfig(task=task, obs_type="environment_state_agent_pos", **overrides)
 
 
 def parse_tasks(value: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:

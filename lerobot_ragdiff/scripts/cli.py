@@ -1,7 +1,7 @@
 """Command-line parsing shared by the project's CLIs: draccus dataclass configs, LeRobot's flag style.
 
-`parse` does what LeRobot's `lerobot.configs.parser.wrap` does for one config class (a `DecodingError`
-becomes one error line, not a traceback) on an explicit argument list, so a CLI with subcommands can
+`parse` does what LeRobot's `lerobot.configs.parser.wrap` does for one config class (a value draccus
+cannot decode becomes one error line, not a traceback) on an explicit argument list, so a CLI with subcommands can
 pick the config class from its first word and tests can call `main(argv)`. Flags of the project's
 earlier argparse CLIs are refused with the flag that replaced them.
 """
@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from typing import TypeVar
 
 import draccus
-from draccus.utils import DecodingError
+from draccus.utils import ParsingError
 
 T = TypeVar("T")
 
@@ -60,8 +60,18 @@ def parse(config_class: type[T], args: Sequence[str], prog: str, renamed: dict[s
         raise CLIError(prog, message)
     try:
         return draccus.parse(config_class=config_class, args=list(args))
-    except DecodingError as err:
-        raise CLIError(prog, str(err).replace("\n", " ")) from None
+    except ParsingError as err:
+        raise CLIError(prog, parsing_error_message(err)) from None
+
+
+def parsing_error_message(err: ParsingError) -> str:
+    """One line for a draccus error: the config's own check (a ValueError in a `__post_init__`, e.g.
+    an env config's) where there is one, else draccus' message."""
+    cause = err.__cause__
+    while isinstance(cause, ParsingError) and cause.__cause__ is not None:
+        cause = cause.__cause__
+    message = str(cause) if isinstance(cause, ValueError) else str(err)
+    return " ".join(message.split())
 
 
 def argv(args: Sequence[str] | None) -> list[str]:

@@ -19,10 +19,12 @@ expert's own actions); merge the result with the demonstrations and train again.
 import logging
 from dataclasses import dataclass, field
 
+from draccus.utils import ParsingError
 from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_ragdiff.recording import RecordSettings, load_episode_log, record_dataset
+from lerobot_ragdiff.scripts import cli
 
 
 def _register_envs() -> None:
@@ -138,7 +140,10 @@ def record(cfg: RecordConfig):
 
 
 def main():
-    record()
+    try:
+        record()
+    except ParsingError as err:  # e.g. an env config's own check of its flags
+        raise cli.CLIError("lerobot-ragdiff-record", cli.parsing_error_message(err)) from None
 
 
 if __name__ == "__main__":
