@@ -5,6 +5,7 @@ import json
 import math
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -352,3 +353,26 @@ def test_drink_fetching_success_is_the_named_drink_lifted():
             _, _, _, _, info = go(env, g + [0, 0, 0.15], 2, grip=0.0)
             assert e.held_object is None  # opening the gripper releases
             assert info["drink_lifted"] is True  # once lifted in the episode, it stays counted
+
+
+# ------------------------------------------------------------------------------------ geometry
+def test_rotation_helpers_compose_as_rotations():
+    from gym_caregiving.geometry import quat_axis_angle, quat_conj, quat_mul, rotation_error
+
+    def mat(q):
+        out = np.empty(9)
+        mujoco.mju_quat2Mat(out, q)
+        return out.reshape(3, 3)
+
+    rng = np.random.default_rng(0)
+    for angle in (1e-5, 0.3, 2.5):
+        axis, other = rng.normal(size=3), rng.normal(size=3)
+        axis, other = axis / np.linalg.norm(axis), other / np.linalg.norm(other)
+        q, base = quat_axis_angle(axis, angle), quat_axis_angle(other, 1.1)
+        assert np.allclose(mat(q) @ axis, axis) and np.isclose(np.trace(mat(q)), 1 + 2 * np.cos(angle))
+        assert np.allclose(mat(quat_mul(q, base)), mat(q) @ mat(base))
+        assert np.allclose(quat_mul(quat_conj(q), q), [1, 0, 0, 0])
+        # the world-frame axis-angle vector taking R to R_target
+        R, R_target = mat(base), mat(q) @ mat(base)
+        assert np.allclose(rotation_error(R_target, R), angle * axis, atol=1e-12)
+    assert np.allclose(rotation_error(np.eye(3), np.eye(3)), 0.0)
