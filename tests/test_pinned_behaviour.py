@@ -70,7 +70,7 @@ def _pusht_env_config():
 def _caregiving_env_config(task: str):
     from gym_caregiving.env_config import CaregivingEnvConfig
 
-    return CaregivingEnvConfig(task=task, obs_type="state", episode_length=CAREGIVING_STEPS)
+    return CaregivingEnvConfig(task=task, obs_type="environment_state_agent_pos", episode_length=CAREGIVING_STEPS)
 
 
 def _rollout_actions(mode: str, memory: Path, checkpoint: Path = ASSETS / "checkpoint", env_cfg=None,

@@ -29,7 +29,7 @@ def main() -> None:
     for task, spec in CAREGIVING_PINS.items():
         with tempfile.TemporaryDirectory() as tmp:
             root, repo_id = Path(tmp) / "dataset", f"local/{task}"
-            record_dataset(CaregivingEnvConfig(task=task, obs_type="state"),
+            record_dataset(CaregivingEnvConfig(task=task, obs_type="environment_state_agent_pos"),
                            RecordSettings(repo_id=repo_id, root=root, episodes=3, careless_fraction=0.34, seed=0,
                                           keep_failed=True), progress=False)
             ds = LeRobotDataset(repo_id, root=root)
