@@ -1,26 +1,27 @@
 """Steer an existing LeRobot `diffusion` (U-Net) checkpoint with value guidance, without retraining.
 
-    .venv/bin/python examples/wrap_diffusion_checkpoint.py --checkpoint=PATH_TO/pretrained_model
+    .venv/bin/python examples/wrap_diffusion_checkpoint.py --policy.path=PATH_TO/pretrained_model [--episodes=3]
 
-With no `--checkpoint`, a small `diffusion` policy is first trained for a few hundred steps with the
+With no `--policy.path`, a small `diffusion` policy is first trained for a few hundred steps with the
 unchanged `lerobot-train` on gym_pusht demonstrations recorded here (a few minutes on CPU). The wrapped
 base supports the samplers dp, cg, sr and value; I-Atten needs cross-attention, which the U-Net lacks.
 """
 
-import argparse
 import os
 import subprocess
 import sys
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from lerobot.envs.configs import PushtEnv
+from lerobot.envs.configs import PushtEnvConfig
 
 from lerobot_ragdiff.configuration_ragdiff import GuidanceConfig, RagDiffConfig
-from lerobot_ragdiff.env_factory import make_env
+from lerobot_ragdiff.env_factory import make_env, task_description
 from lerobot_ragdiff.evaluation import PolicyRunner
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+from lerobot_ragdiff.scripts import cli
 from lerobot_ragdiff.smoke_data import record_gym_pusht
 
 REGION = {"kind": "circle", "center": [256.0, 256.0], "radius": 80.0}
@@ -37,14 +38,23 @@ def train_small_diffusion(work: Path) -> Path:
     return work / "train" / "checkpoints" / "last" / "pretrained_model"
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", type=Path, default=None)
-    parser.add_argument("--episodes", type=int, default=3)
-    args = parser.parse_args()
+@dataclass
+class PolicyPathConfig:
+    # A LeRobot `diffusion` pretrained_model folder (default: train a small one first).
+    path: str | None = None
+
+
+@dataclass
+class ExampleConfig:
+    policy: PolicyPathConfig = field(default_factory=PolicyPathConfig)
+    episodes: int = 3
+
+
+def main(argv: list[str] | None = None):
+    args = cli.parse(ExampleConfig, cli.argv(argv), "wrap_diffusion_checkpoint.py")
     with tempfile.TemporaryDirectory() as tmp:
-        checkpoint = args.checkpoint or train_small_diffusion(Path(tmp))
-        env_cfg = PushtEnv(obs_type="environment_state_agent_pos", episode_length=100)
+        checkpoint = Path(args.policy.path) if args.policy.path else train_small_diffusion(Path(tmp))
+        env_cfg = PushtEnvConfig(obs_type="environment_state_agent_pos", episode_length=100)
         for sampler in ("dp", "value"):
             config = RagDiffConfig(device="cpu", base_policy_path=str(checkpoint), sampler=sampler,
                                    guidance=GuidanceConfig(preference={"regions": [REGION]}, value_scale=1.0,
@@ -54,9 +64,9 @@ def main():
             inside = []
             for seed in range(args.episodes):
                 obs, _ = env.reset(seed=seed)
-                runner.policy.reset()
+                runner.reset()
                 for _ in range(100):
-                    obs, _, terminated, truncated, _ = env.step(runner.act(obs, "Push the T."))
+                    obs, _, terminated, truncated, _ = env.step(runner.act(obs, task_description(env)))
                     inside.append(np.linalg.norm(obs["agent_pos"] - np.array(REGION["center"])) < REGION["radius"])
                     if terminated or truncated:
                         break

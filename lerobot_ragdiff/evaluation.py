@@ -1,8 +1,9 @@
 """Episode runner for the project's envs: the per-episode figures `lerobot-eval` does not aggregate
 (force- and afford-violation rates, trajectories, forces against the threshold, frames for videos).
 
-It goes through the same LeRobot pieces as `lerobot-eval`: `preprocess_observation`, the env's
-processors, the policy's saved pre/post-processors, `select_action`.
+It goes through the same LeRobot pieces as `lerobot-eval`: the env built by LeRobot's env factory and
+its observations converted by LeRobot's functions (env_factory.py), the env's processors, the policy's
+saved pre/post-processors, `select_action`.
 """
 
 from collections.abc import Callable
@@ -15,9 +16,11 @@ import torch
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.factory import make_env_pre_post_processors
-from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import make_pre_post_processors
+from lerobot.processor import policy_output_to_transition, transition_to_policy_action
+from lerobot.utils.constants import ACTION
 
+from .env_factory import observation_batch, task_description
 from .modeling_ragdiff import RagDiffPolicy
 
 
@@ -72,17 +75,18 @@ class PolicyRunner:
             config.__post_init__()  # an override gets the checks a config file gets
         return cls(RagDiffPolicy.from_pretrained(path, config=config), env_cfg, path)
 
+    def reset(self) -> None:
+        """Start an episode: the policy's queues and its processors' state, as `lerobot-eval` resets them."""
+        self.policy.reset()
+        self.pre.reset()
+        self.post.reset()
+
     @torch.inference_mode()
     def act(self, obs: dict, task: str) -> np.ndarray:
-        batched = {k: (v[None] if isinstance(v, np.ndarray) else v) for k, v in obs.items()}
-        if isinstance(obs.get("pixels"), dict):
-            batched["pixels"] = {k: v[None] for k, v in obs["pixels"].items()}
-        observation = preprocess_observation(batched)
-        observation["task"] = [task]
-        observation = self.pre(self.env_pre(observation))
-        action = self.post(self.policy.select_action(observation))
-        if isinstance(action, dict):  # some env post-processors work on transitions
-            action = action["action"]
+        """The action for an env's raw observation `obs`, through the steps of `lerobot-eval`'s rollout."""
+        observation = self.pre(self.env_pre(observation_batch(obs, task)))
+        action = transition_to_policy_action(policy_output_to_transition(self.policy.select_action(observation)))
+        action = self.env_post({ACTION: self.post(action)})[ACTION]
         return action[0].cpu().numpy()
 
 
@@ -95,9 +99,8 @@ def run_episode(runner: PolicyRunner, env: gym.Env, seed: int, render: bool = Fa
     returns the action to execute instead of the policy's (e.g. jittered to record the force's response
     to the command, force_fit.collect_step_pairs)."""
     obs, info = env.reset(seed=seed)
-    runner.policy.reset()
+    runner.reset()
     torch.manual_seed(seed if noise_seed is None else noise_seed)
-    task = getattr(env.unwrapped, "task_description", "") or ""
     result = EpisodeResult(seed=seed, success=False, steps=0, force_violation_rate=0.0,
                            afford_violation_rate=0.0, progress=0.0)
     if render:
@@ -108,7 +111,7 @@ def run_episode(runner: PolicyRunner, env: gym.Env, seed: int, render: bool = Fa
     while not done:
         if memory is not None:
             updated_before = sum(bool(e.get("updated")) for e in memory.entries)
-        action = runner.act(obs, task)
+        action = runner.act(obs, task_description(env))
         if act_hook is not None:
             action = act_hook(obs, action)
         obs, _, terminated, truncated, info = env.step(action)
