@@ -1,9 +1,9 @@
 """Command-line parsing shared by the project's CLIs: draccus dataclass configs, LeRobot's flag style.
 
 `parse` does what LeRobot's `lerobot.configs.parser.wrap` does for one config class (a value draccus
-cannot decode becomes one error line, not a traceback) on an explicit argument list, so a CLI with subcommands can
-pick the config class from its first word and tests can call `main(argv)`. Flags of the project's
-earlier argparse CLIs are refused with the flag that replaced them.
+cannot decode becomes one error line, not a traceback) on an explicit argument list, so a CLI with
+subcommands can pick the config class from its first word and tests can call `main(argv)`. Flags of
+the project's earlier argparse CLIs are refused with the flag that replaced them.
 """
 
 import dataclasses
@@ -37,17 +37,20 @@ def renamed_flag_error(args: Sequence[str], config_class: type, renamed: dict[st
     Forms refused: a flag in `renamed` (old name -> new flag), a bare boolean flag (`--x` where draccus
     takes `--x=true`), and a comma-separated list where draccus takes `[a,b]`."""
     fields = _leaf_fields(config_class)
-    for arg in args:
+    for i, arg in enumerate(args):
         if not arg.startswith("--"):
             continue
         name, has_value, value = arg.partition("=")
         if name in renamed:
             return f"`{name}` is now `{renamed[name]}`"
+        if not has_value:  # `--key value`, which argparse (and so draccus) also takes
+            following = args[i + 1] if i + 1 < len(args) else None
+            has_value, value = following is not None and not following.startswith("--"), following or ""
         kind = fields.get(name[2:])
         if kind == "bool" and not has_value:
             return f"`{name}` is now `{name}=true`"
         if kind == "sequence" and has_value and not value.lstrip().startswith("["):
-            return f"`{arg}` is now `{name}=[{value}]`"
+            return f"`{name}={value}` is now `{name}=[{value}]`"
     return None
 
 
