@@ -2,14 +2,16 @@
 in red and goal in green, next to the wrist camera and the two 96x96 observation images), taken part
 way through a careful expert's episode.
 
-    .venv/bin/python -m gym_caregiving.render_docs --out docs/img
+    .venv/bin/python -m gym_caregiving.render_docs --output_dir=docs/img
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+import draccus
 import gymnasium as gym
 import imageio.v2 as imageio
 import numpy as np
@@ -46,11 +48,17 @@ def render_task(task: str, seed: int, steps: int) -> np.ndarray:
     return np.concatenate([scene, side], axis=1)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", default="docs/img")
-    args = ap.parse_args()
-    out = Path(args.out)
+@dataclass
+class RenderDocsConfig:
+    # Folder the PNGs are written to.
+    output_dir: str = "docs/img"
+
+
+def main(argv: list[str] | None = None):
+    args = sys.argv[1:] if argv is None else argv
+    if any(arg.split("=")[0] == "--out" for arg in args):
+        sys.exit("render_docs: error: `--out` is now `--output_dir`")
+    out = Path(draccus.parse(RenderDocsConfig, args=args).output_dir)
     out.mkdir(parents=True, exist_ok=True)
     for task in TASKS:
         seed, steps = SHOTS[task]
