@@ -304,6 +304,9 @@ class _HoldStill:
     def __init__(self, policy):
         self.policy = policy
 
+    def reset(self):
+        self.policy.reset()
+
     def act(self, obs, task):
         return np.asarray(obs["agent_pos"][:3], dtype=np.float32)
 

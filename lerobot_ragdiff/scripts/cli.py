@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from typing import TypeVar
 
 import draccus
-from draccus.utils import ParsingError
+from draccus.utils import DecodingError, ParsingError
 
 T = TypeVar("T")
 
@@ -68,13 +68,15 @@ def parse(config_class: type[T], args: Sequence[str], prog: str, renamed: dict[s
 
 
 def parsing_error_message(err: ParsingError) -> str:
-    """One line for a draccus error: the config's own check (a ValueError in a `__post_init__`, e.g.
-    an env config's) where there is one, else draccus' message."""
-    cause = err.__cause__
-    while isinstance(cause, ParsingError) and cause.__cause__ is not None:
-        cause = cause.__cause__
-    message = str(cause) if isinstance(cause, ValueError) else str(err)
-    return " ".join(message.split())
+    """One line for a draccus error: a config's own check (a ValueError its `__post_init__` raised, e.g.
+    an env config's) where there is one, else draccus' message, which names the field it could not decode."""
+    link = err
+    while isinstance(link, ParsingError):
+        cause = link.__cause__
+        if isinstance(cause, ValueError) and not isinstance(link, DecodingError):
+            return " ".join(str(cause).split())
+        link = cause
+    return " ".join(str(err).split())
 
 
 def argv(args: Sequence[str] | None) -> list[str]:
