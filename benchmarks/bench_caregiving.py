@@ -28,7 +28,7 @@ from lerobot_ragdiff.stats import mean_summary, rate_summary  # noqa: E402
 
 
 def run_expert(task: str, careful: bool, seeds: range) -> dict:
-    env = gym.make(f"gym_caregiving/{task}", obs_type="state", disable_env_checker=True)
+    env = gym.make(f"gym_caregiving/{task}", obs_type="environment_state_agent_pos", disable_env_checker=True)
     rows = []
     for seed in seeds:
         obs, info = env.reset(seed=seed)
