@@ -88,3 +88,12 @@ def test_memory_cli_pull_resolves_the_dataset_repo(tmp_path, hub_cache):
     with pytest.raises(SystemExit) as missing:
         memory_cli.main(["pull", "--repo_id=user/does_not_exist"])
     assert "Cannot fetch the dataset repo 'user/does_not_exist'" in str(missing.value.code)
+
+
+def test_memory_cli_pull_refuses_a_revision_that_is_a_path(hub_cache):
+    from lerobot_ragdiff.scripts import memory as memory_cli
+
+    for revision in ("../../..", "/etc", "main/../../x"):
+        with pytest.raises(SystemExit) as refused:
+            memory_cli.main(["pull", "--repo_id=user/prefmem", f"--revision={revision}"])
+        assert "is not a branch, tag or commit name" in str(refused.value.code)

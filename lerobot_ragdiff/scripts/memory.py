@@ -236,6 +236,9 @@ def main(argv: list[str] | None = None) -> None:
             from huggingface_hub import snapshot_download
             from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
+            from lerobot_ragdiff.memory.checks import check_revision
+
+            check_revision(cfg.revision)
             try:
                 folder = snapshot_download(repo_id=cfg.repo_id, repo_type="dataset", revision=cfg.revision)
             except (HfHubHTTPError, LocalEntryNotFoundError) as err:  # not on the Hub, or offline and not cached
