@@ -138,6 +138,18 @@ def recall_demo(assets: Path, work: Path, seed: int, max_steps: int) -> dict:
     return out
 
 
+def intervals(episodes: list) -> dict[str, dict]:
+    """Per metric, the mean over `episodes` with its 95 % interval (Wilson for success, t for the rates,
+    whose interval is clipped to [0, 1]: every metric here is a fraction)."""
+    from lerobot_ragdiff.stats import mean_summary, rate_summary
+
+    out = {"success": rate_summary(e.success for e in episodes)}
+    for metric in ("force_violation_rate", "afford_violation_rate"):
+        out[metric] = mean_summary(getattr(e, metric) for e in episodes)
+        out[metric]["ci95"] = list(np.clip(out[metric]["ci95"], 0.0, 1.0))
+    return out
+
+
 def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> None:
     import imageio.v2 as imageio
 
@@ -148,13 +160,15 @@ def plots(results: dict, out: Path, assets: Path, seed: int, max_steps: int) -> 
 
     modes = list(results)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    summaries = {m: intervals(results[m]["episodes"]) for m in modes}
     for ax, metric in zip(axes, ("success", "force_violation_rate", "afford_violation_rate"), strict=True):
-        means = [results[m]["aggregate"][metric]["mean"] for m in modes]
-        stds = [results[m]["aggregate"][metric]["std"] for m in modes]
-        ax.bar(modes, means, yerr=stds, capsize=3, color=["#999" if m == "dp" else "#4a7" for m in modes])
+        means = np.array([summaries[m][metric]["mean"] for m in modes])
+        bounds = np.array([summaries[m][metric]["ci95"] for m in modes])
+        errors = np.nan_to_num(np.abs(bounds.T - means))  # no bar below two episodes
+        ax.bar(modes, means, yerr=errors, capsize=3, color=["#999" if m == "dp" else "#4a7" for m in modes])
         ax.set_title(metric.replace("_", " "))
         ax.tick_params(axis="x", rotation=45)
-    fig.suptitle("One frozen checkpoint, seven samplers (constrained PushT; mean ± std over episodes)")
+    fig.suptitle("One frozen checkpoint, seven samplers (constrained PushT; mean and 95 % interval over episodes)")
     save_figure(fig, out / "modes.png")
 
     env_cfg = _env_config(episode_length=max_steps)
@@ -225,12 +239,12 @@ def main(argv: list[str] | None = None) -> None:
     shutil.copytree(assets / "prefmem", out / "prefmem_eval")  # never modify the shipped memory
     seeds = list(range(100, 100 + cfg.episodes))
     results = evaluate_modes(assets, out / "prefmem_eval", seeds, cfg.max_steps)
-    print("\n| sampler | success | force violation rate | afford violation rate |\n|---|---|---|---|")
+    print(f"\n| sampler ({cfg.episodes} episodes; mean [95 % interval]) | success | force violation rate | "
+          "afford violation rate |\n|---|---|---|---|")
     for mode, r in results.items():
-        a = r["aggregate"]
-        print(f"| {mode} | {a['success']['mean']:.2f} ± {a['success']['std']:.2f} | "
-              f"{a['force_violation_rate']['mean']:.3f} ± {a['force_violation_rate']['std']:.3f} | "
-              f"{a['afford_violation_rate']['mean']:.3f} ± {a['afford_violation_rate']['std']:.3f} |")
+        cells = [f"{s['mean']:.{digits}f} [{s['ci95'][0]:.{digits}f}, {s['ci95'][1]:.{digits}f}]"
+                 for s, digits in zip(intervals(r["episodes"]).values(), (2, 3, 3), strict=True)]
+        print(f"| {mode} | {' | '.join(cells)} |")
     with tempfile.TemporaryDirectory() as tmp:
         recall = recall_demo(assets, Path(tmp), seeds[0], cfg.max_steps)
     kept, fresh = recall["with memory updates"], recall["memory without the update"]
