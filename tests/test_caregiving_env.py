@@ -5,6 +5,7 @@ import json
 import math
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -25,7 +26,7 @@ INFO_KEYS = {"is_success", "progress", "force", "contact", "force_threshold", "f
 
 
 def make(task, **kw):
-    kw.setdefault("obs_type", "state")
+    kw.setdefault("obs_type", "environment_state_agent_pos")
     return gym.make(f"gym_caregiving/{task}", disable_env_checker=True, **kw)
 
 
@@ -129,6 +130,11 @@ def test_bad_input_is_a_clear_error():
             BedBathingEnv(force_threshold=bad)
     with pytest.raises(ValueError, match="obs_type"):
         CaregivingEnvConfig(obs_type="pixels")
+    # The state-only mode has LeRobot's pusht name; the earlier one names it.
+    with pytest.raises(ValueError, match="`env.obs_type=state` is now `env.obs_type=environment_state_agent_pos`"):
+        CaregivingEnvConfig(obs_type="state")
+    with pytest.raises(ValueError, match="`obs_type=state` is now `obs_type=environment_state_agent_pos`"):
+        BedBathingEnv(obs_type="state")
     with pytest.raises(ValueError, match="preference_mode"):
         BedBathingEnv(preference_mode="sometimes")
     with pytest.raises(ValueError, match="Unknown user-preference field"):
@@ -154,11 +160,11 @@ def test_env_config_features_and_gym_kwargs():
     assert cfg.episode_length == TASK_SPECS["DrinkFetching-v0"].episode_length
     kw = cfg.gym_kwargs
     assert kw["user"] == {"force_threshold": 5.0, "choice": 1} and kw["preference_schedule"][0]["choice"] == 0
-    env = gym.make(cfg.gym_id, disable_env_checker=True, **{**kw, "obs_type": "state"})
+    env = gym.make(cfg.gym_id, disable_env_checker=True, **{**kw, "obs_type": "environment_state_agent_pos"})
     env.reset(seed=0)
     assert env.unwrapped.user.choice == 1 and env.unwrapped.user.force_threshold == 5.0
     assert "juice" in env.unwrapped.task_description.lower()
-    assert "pixels/scene" not in CaregivingEnvConfig(obs_type="state").features
+    assert "pixels/scene" not in CaregivingEnvConfig(obs_type="environment_state_agent_pos").features
 
 
 # ------------------------------------------------------------------------------------ preferences
@@ -347,3 +353,26 @@ def test_drink_fetching_success_is_the_named_drink_lifted():
             _, _, _, _, info = go(env, g + [0, 0, 0.15], 2, grip=0.0)
             assert e.held_object is None  # opening the gripper releases
             assert info["drink_lifted"] is True  # once lifted in the episode, it stays counted
+
+
+# ------------------------------------------------------------------------------------ geometry
+def test_rotation_helpers_compose_as_rotations():
+    from gym_caregiving.geometry import quat_axis_angle, quat_conj, quat_mul, rotation_error
+
+    def mat(q):
+        out = np.empty(9)
+        mujoco.mju_quat2Mat(out, q)
+        return out.reshape(3, 3)
+
+    rng = np.random.default_rng(0)
+    for angle in (1e-5, 0.3, 2.5):
+        axis, other = rng.normal(size=3), rng.normal(size=3)
+        axis, other = axis / np.linalg.norm(axis), other / np.linalg.norm(other)
+        q, base = quat_axis_angle(axis, angle), quat_axis_angle(other, 1.1)
+        assert np.allclose(mat(q) @ axis, axis) and np.isclose(np.trace(mat(q)), 1 + 2 * np.cos(angle))
+        assert np.allclose(mat(quat_mul(q, base)), mat(q) @ mat(base))
+        assert np.allclose(quat_mul(quat_conj(q), q), [1, 0, 0, 0])
+        # the world-frame axis-angle vector taking R to R_target
+        R, R_target = mat(base), mat(q) @ mat(base)
+        assert np.allclose(rotation_error(R_target, R), angle * axis, atol=1e-12)
+    assert np.allclose(rotation_error(np.eye(3), np.eye(3)), 0.0)
