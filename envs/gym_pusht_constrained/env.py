@@ -49,17 +49,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pygame
 import pymunk
 from gym_pusht.envs.pusht import PushTEnv
 from gymnasium import spaces
 
-from .regions import union_sdf
+from .overlay import REGION_EDGE, REGION_FILL, RegionOverlay  # noqa: F401 (REGION_*: re-exported)
+from .regions import swept_union_sdf, union_sdf
 from .users import STATED_MODES, Preference, SimulatedUser, UserPopulation, as_change, preference_dim
 
 OBS_TYPES = ("environment_state_agent_pos", "pixels_agent_pos")
-REGION_FILL = (230, 40, 40, 90)
-REGION_EDGE = (200, 0, 0)
 
 TASK = "Push the T-shaped block onto the green target."
 
@@ -119,8 +117,7 @@ class PushTConstrainedEnv(PushTEnv):
             visualization_height=visualization_height,
         )
         self.user: SimulatedUser | None = None
-        self._overlay = None
-        self._overlay_key = None
+        self._overlay = RegionOverlay()
         self._reset_counters()
 
     # ------------------------------------------------------------------ spaces
@@ -229,7 +226,7 @@ class PushTConstrainedEnv(PushTEnv):
                 self._n_force_violations += 1
         if user.regions:
             end = tuple(self.agent.position)
-            sdf, sdf_min = self._swept_sdf(user.regions, start, end)
+            sdf, sdf_min = swept_union_sdf(user.regions, start, end)
         else:
             sdf = sdf_min = math.inf
         if sdf_min < 0.0:
@@ -254,37 +251,6 @@ class PushTConstrainedEnv(PushTEnv):
     def _episode_metrics(self, info: dict) -> dict[str, float]:
         """The episode's figures so far, where `lerobot-eval` records each episode's last values."""
         return {k: float(info[k]) for k in self.episode_metric_keys if k != "is_success" and k in info}
-
-    @staticmethod
-    def _swept_sdf(regions, a, b) -> tuple[float, float]:
-        """(signed distance at b, minimum signed distance along the segment a-b) to the union of the
-        regions. The minimum is exact for circles and sampled every 2 px for boxes; a region is skipped
-        when the 1-Lipschitz bound rules out any point of the segment being inside it."""
-        dx, dy = b[0] - a[0], b[1] - a[1]
-        length = math.hypot(dx, dy)
-        at_end = best = math.inf
-        for r in regions:
-            sb = r.sdf(*b)
-            at_end = min(at_end, sb)
-            if sb - length > 0.0:  # every point of the segment is within `length` of b
-                best = min(best, sb)
-                continue
-            sa = r.sdf(*a)
-            m = min(sa, sb)
-            if sa + sb > length or length == 0.0:
-                best = min(best, m)
-                continue
-            if r.shape == "circle":
-                cx, cy = r.center
-                t = ((cx - a[0]) * dx + (cy - a[1]) * dy) / (length * length)
-                t = min(max(t, 0.0), 1.0)
-                m = math.hypot(a[0] + t * dx - cx, a[1] + t * dy - cy) - r.radius
-            else:
-                n = int(length // 2.0) + 2
-                pts = np.asarray(a) + np.linspace(0.0, 1.0, n)[:, None] * np.array([dx, dy])
-                m = float(r.sdf_array(pts).min())
-            best = min(best, m)
-        return at_end, best
 
     def _constraint_info(self, force, contact, violation, sdf=None, sdf_min=None, changed=False) -> dict:
         user = self.user
@@ -331,25 +297,8 @@ class PushTConstrainedEnv(PushTEnv):
     def _draw(self):
         screen = super()._draw()
         if self.user is not None and self.user.regions:
-            key = self.user.regions
-            if self._overlay_key != key:
-                self._overlay = [self._make_overlay(r) for r in key]
-                self._overlay_key = key
-            for surface, topleft in self._overlay:
-                screen.blit(surface, topleft)
+            self._overlay.draw(screen, self.user.regions)
         return screen
-
-    @staticmethod
-    def _make_overlay(region) -> tuple[pygame.Surface, tuple[int, int]]:
-        """A translucent sprite of the region, cropped to its bounding box (cheap to blit every frame)."""
-        (x0, y0), (x1, y1) = region.bounds()
-        x0, y0 = int(math.floor(x0)) - 3, int(math.floor(y0)) - 3
-        w, h = int(math.ceil(x1)) + 3 - x0, int(math.ceil(y1)) + 3 - y0
-        surface = pygame.Surface((w, h), pygame.SRCALPHA)
-        pts = [(p[0] - x0, p[1] - y0) for p in region.polygon(n_circle=64)]
-        pygame.draw.polygon(surface, REGION_FILL, pts)
-        pygame.draw.polygon(surface, REGION_EDGE + (255,), pts, width=3)
-        return surface, (x0, y0)
 
     # ------------------------------------------------------------------ descriptions
     @property

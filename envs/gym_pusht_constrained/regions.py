@@ -189,3 +189,34 @@ def union_sdf_array(regions, points: np.ndarray) -> np.ndarray:
     for r in regions:
         out = np.minimum(out, r.sdf_array(p))
     return out
+
+
+def swept_union_sdf(regions, a, b) -> tuple[float, float]:
+    """(signed distance at b, minimum signed distance along the segment a-b) to the union of the
+    regions. The minimum is exact for circles and sampled every 2 px for boxes; a region is skipped
+    when the 1-Lipschitz bound rules out any point of the segment being inside it."""
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    length = math.hypot(dx, dy)
+    at_end = best = math.inf
+    for r in regions:
+        sb = r.sdf(*b)
+        at_end = min(at_end, sb)
+        if sb - length > 0.0:  # every point of the segment is within `length` of b
+            best = min(best, sb)
+            continue
+        sa = r.sdf(*a)
+        m = min(sa, sb)
+        if sa + sb > length or length == 0.0:
+            best = min(best, m)
+            continue
+        if r.shape == "circle":
+            cx, cy = r.center
+            t = ((cx - a[0]) * dx + (cy - a[1]) * dy) / (length * length)
+            t = min(max(t, 0.0), 1.0)
+            m = math.hypot(a[0] + t * dx - cx, a[1] + t * dy - cy) - r.radius
+        else:
+            n = int(length // 2.0) + 2
+            pts = np.asarray(a) + np.linspace(0.0, 1.0, n)[:, None] * np.array([dx, dy])
+            m = float(r.sdf_array(pts).min())
+        best = min(best, m)
+    return at_end, best
