@@ -107,7 +107,7 @@ class Region:
 
 @dataclass(frozen=True)
 class UserPreference:
-    """One simulated user's preference (DESIGN §8). ``force_threshold=inf`` means no force limit."""
+    """One simulated user's preference. ``force_threshold=inf`` means no force limit."""
 
     force_threshold: float = math.inf
     region: Region = field(default_factory=Region)

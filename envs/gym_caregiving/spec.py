@@ -1,6 +1,6 @@
 """Static facts about the caregiving tasks, importable without MuJoCo (the env config uses them).
 
-Every task shares the observation contract of DESIGN §7:
+Every task shares one observation contract:
 
 - ``agent_pos`` (11): tool-centre-point position in the world frame [m] (3), the seven Gen3 joint
   angles wrapped to [-pi, pi) [rad] (7), and the tool's gripper/holder state in [0, 1] (1: closed or
