@@ -36,7 +36,10 @@ def test_task_and_mode_names_are_checked():
 
 @pytest.mark.parametrize("flag, message", [
     ("--budget=huge", "budget"), ("--tasks=Cooking", "Cooking"), ("--protocols=q3", "q3"),
-    ("--checkpoint=/nonexistent", "one task"), ("--tasks=Serving --checkpoint=/nonexistent", "does not exist"),
+    ("--policy.path=/nonexistent", "one task"), ("--tasks=Serving --policy.path=/nonexistent", "does not exist"),
+    ("--tasks=Serving --checkpoint=c", "`--checkpoint` is now `--policy.path`"),
+    ("--tasks=Serving --dataset_root=d", "`--dataset_root` is now `--dataset.root`"),
+    ("--report_only", "`--report_only` is now `--report_only=true`"),
     ("--workers=0", "workers"),
 ])
 def test_bench_cli_rejects_bad_flags(flag, message, tmp_path, monkeypatch):

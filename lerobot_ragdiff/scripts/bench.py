@@ -15,7 +15,7 @@ Examples::
     lerobot-ragdiff-bench --budget=smoke                  # ~10 min on 2 CPU cores: checks the pipeline
     lerobot-ragdiff-bench --budget=full --workers=2       # the docs' table (hours), two cells at a time
     lerobot-ragdiff-bench --budget=full --tasks=BedBathing,Serving --modes=dp,ragdiff
-    lerobot-ragdiff-bench --budget=full --tasks=BedBathing --checkpoint=outputs/train/.../pretrained_model
+    lerobot-ragdiff-bench --budget=full --tasks=BedBathing --policy.path=outputs/train/.../pretrained_model
     lerobot-ragdiff-bench --budget=full --report_only=true   # re-draw table and plots from finished cells
 
 Resumable: a finished stage (dataset, checkpoint, memory) or cell (task x protocol x mode) is not
@@ -28,15 +28,16 @@ share one ``--output_dir`` in parallel.
 
 import logging
 import os
-import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+
+from lerobot_ragdiff.scripts import cli
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from lerobot.configs import parser  # noqa: E402
+PROG = "lerobot-ragdiff-bench"
 
 
 @dataclass
@@ -52,10 +53,11 @@ class BenchConfig:
     protocols: str = "all"
     # Where everything goes (default: outputs/bench/<budget>).
     output_dir: str | None = None
-    # A recorded LeRobotDataset to use instead of recording (one task only).
-    dataset_root: str | None = None
-    # A trained ragdiff checkpoint (pretrained_model folder) to use instead of training (one task only).
-    checkpoint: str | None = None
+    # `--dataset.root`: a recorded LeRobotDataset to use instead of recording (one task only).
+    dataset: cli.DatasetRootConfig = field(default_factory=cli.DatasetRootConfig)
+    # `--policy.path`: a trained ragdiff checkpoint (pretrained_model folder) to use instead of training
+    # (one task only).
+    policy: cli.PolicyPathConfig = field(default_factory=cli.PolicyPathConfig)
     # Also sweep attn_scale and value_scale (ragdiff, Q1) on this task; empty: no sweep.
     sensitivity_task: str = ""
     # Only rebuild results.json, the table and the plots from the finished cells.
@@ -80,12 +82,11 @@ class BenchConfig:
         bad = [p for p in self.protocol_list if p not in PROTOCOLS]
         if bad or not self.protocol_list:
             raise ValueError(f"Unknown protocol(s) {bad or names}; choose from {', '.join(PROTOCOLS)} (or 'all').")
-        if (self.dataset_root or self.checkpoint) and len(self.task_list) != 1:
-            raise ValueError("`dataset_root` / `checkpoint` belong to one task: pass a single `--tasks`.")
-        for name in ("dataset_root", "checkpoint"):
-            path = getattr(self, name)
+        if (self.dataset.root or self.policy.path) and len(self.task_list) != 1:
+            raise ValueError("`--dataset.root` / `--policy.path` belong to one task: pass a single `--tasks`.")
+        for flag, path in (("--dataset.root", self.dataset.root), ("--policy.path", self.policy.path)):
             if path and not Path(path).exists():
-                raise ValueError(f"`{name}` {path} does not exist.")
+                raise ValueError(f"`{flag}` {path} does not exist.")
         if not isinstance(self.workers, int) or self.workers < 1:
             raise ValueError(f"`workers` must be a positive integer. Got {self.workers!r}.")
         if self.sensitivity_task:
@@ -111,8 +112,8 @@ def run(cfg: BenchConfig) -> Path:
     cfg.out.mkdir(parents=True, exist_ok=True)
     store = CellStore(cfg.out)
     if not cfg.report_only:
-        pipelines = {t: TaskPipeline(t, budget, cfg.out, Path(cfg.dataset_root) if cfg.dataset_root else None,
-                                     Path(cfg.checkpoint) if cfg.checkpoint else None, cfg.seed)
+        pipelines = {t: TaskPipeline(t, budget, cfg.out, Path(cfg.dataset.root) if cfg.dataset.root else None,
+                                     Path(cfg.policy.path) if cfg.policy.path else None, cfg.seed)
                      for t in cfg.task_list}
         stages = "Record / train / DAgger / restart / fit g_phi and h_phi / build PrefMem"
         with tqdm(total=len(pipelines), desc=stages, unit="task") as bar:
@@ -175,24 +176,15 @@ def run(cfg: BenchConfig) -> Path:
     return cfg.out
 
 
-@parser.wrap()
-def bench(cfg: BenchConfig):
-    logging.basicConfig(level=logging.WARNING)
-    return run(cfg)
-
-
-def main():
-    from draccus.utils import ParsingError
-
+def main(argv: list[str] | None = None) -> None:
     from lerobot_ragdiff.bench.pipeline import StageError
 
+    cfg = cli.parse(BenchConfig, cli.argv(argv), PROG)
+    logging.basicConfig(level=logging.WARNING)
     try:
-        bench()
-    except (ParsingError, ValueError, StageError) as err:  # bad flags, a failed stage: one line (and its log)
-        # draccus wraps BenchConfig's own check in "Couldn't instantiate class ..."; say the check's words.
-        while isinstance(err, ParsingError) and err.__cause__ is not None:
-            err = err.__cause__
-        sys.exit(f"lerobot-ragdiff-bench: error: {err}")
+        run(cfg)
+    except (ValueError, StageError) as err:  # a failed stage: one line (and its log)
+        raise cli.CLIError(PROG, str(err)) from None
 
 
 if __name__ == "__main__":

@@ -24,6 +24,28 @@ RENAMED_FLAGS = {
 }
 
 
+@dataclasses.dataclass
+class PolicyPathConfig:
+    """`--policy.path`: a trained checkpoint (a `pretrained_model` folder), as in `lerobot-eval`."""
+
+    path: str | None = None
+
+
+@dataclasses.dataclass
+class DatasetConfig:
+    """`--dataset.repo_id` / `--dataset.root`: a LeRobotDataset, as in `lerobot-train`."""
+
+    repo_id: str | None = None
+    root: str | None = None
+
+
+@dataclasses.dataclass
+class DatasetRootConfig:
+    """`--dataset.root`: a LeRobotDataset folder (its repo_id is read from it or not needed)."""
+
+    root: str | None = None
+
+
 class CLIError(SystemExit):
     """Exit with one line `<prog>: error: <message>` (a SystemExit: no traceback)."""
 
