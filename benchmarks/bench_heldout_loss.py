@@ -2,10 +2,10 @@
 was trained on against held-out ones tells over- from underfitting (`lerobot-train` logs only the
 training batches' loss).
 
-    .venv/bin/python benchmarks/bench_heldout_loss.py --checkpoint=DIR/pretrained_model \\
-        --dataset_root=DATASET --episodes=0:100 --episodes=100:400 [--batches=20] [--batch_size=64]
+    .venv/bin/python benchmarks/bench_heldout_loss.py --policy.path=DIR/pretrained_model \\
+        --dataset.root=DATASET --episodes="[[0,100],[100,400]]" [--batches=20] [--batch_size=64]
 
-Each `--episodes=A:B` is one split (episodes A to B-1). The checkpoint's own pre-processor normalises
+Each pair `[A,B]` of `--episodes` is one split (episodes A to B-1), named `A:B` in the output. The checkpoint's own pre-processor normalises
 the batches; the policy runs in eval mode (no dropout) without gradients. Every split and every
 checkpoint draws the same frames from the same episodes and the same diffusion noise and timesteps
 (seeded), so two checkpoints' figures on one split are paired. Beside the loss terms (whose mean over
@@ -17,8 +17,8 @@ statistics differ (bases trained on different recordings); the loss terms are in
 own normalised units. Prints the mean of each figure over the batches, ± its 95 % t interval.
 """
 
-import argparse
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -30,17 +30,44 @@ from torch.utils.data import default_collate
 from tqdm import tqdm
 
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+from lerobot_ragdiff.scripts import cli
 from lerobot_ragdiff.stats import t_interval
 
+PROG = "bench_heldout_loss.py"
 
-def episode_range(text: str) -> range:
-    try:
-        start, stop = (int(x) for x in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--episodes takes A:B (episodes A to B-1), got {text!r}") from None
-    if not 0 <= start < stop:
-        raise argparse.ArgumentTypeError(f"--episodes {text!r}: need 0 <= A < B")
-    return range(start, stop)
+
+@dataclass
+class HeldoutLossConfig:
+    # The ragdiff checkpoint (pretrained_model folder).
+    policy: cli.PolicyPathConfig = field(default_factory=cli.PolicyPathConfig)
+    dataset: cli.DatasetConfig = field(default_factory=lambda: cli.DatasetConfig(repo_id="local/heldout"))
+    # The splits, each a pair [A,B]: episodes A to B-1.
+    episodes: list[tuple[int, int]] = field(default_factory=list)
+    batches: int = 20
+    batch_size: int = 64
+    seed: int = 0
+    # A JSON file for the figures (overwritten).
+    output: str | None = None
+
+    def __post_init__(self):
+        if self.policy.path is None or self.dataset.root is None:
+            raise ValueError("`--policy.path` and `--dataset.root` are required.")
+        if not self.episodes:
+            raise ValueError('`--episodes` is required, e.g. `--episodes="[[0,100],[100,400]]"`.')
+        for start, stop in self.episodes:
+            if not 0 <= start < stop:
+                raise ValueError(f"`--episodes` [{start},{stop}]: need 0 <= A < B")
+        if self.batches < 2 or self.batch_size < 1:
+            raise ValueError("`--batches` must be at least 2 (for an interval) and `--batch_size` at least 1")
+
+
+def old_episodes_flag(args: list[str]) -> str | None:
+    """The message for argparse's repeated `--episodes=A:B`, or None."""
+    splits = [a.partition("=")[2] for a in args if a.startswith("--episodes=") and ":" in a]
+    if not splits:
+        return None
+    pairs = ",".join(f"[{x.replace(':', ',')}]" for x in splits)
+    return f"`--episodes={splits[0]}` is now `--episodes=[{pairs}]` (each split a pair [A,B])"
 
 
 def executed_action_mse(policy, postprocessor, batch: dict, actions: torch.Tensor) -> float:
@@ -76,43 +103,38 @@ def split_losses(policy, preprocessor, postprocessor, dataset: LeRobotDataset, b
     return terms
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", type=Path, required=True, help="a ragdiff pretrained_model folder")
-    parser.add_argument("--dataset_root", type=Path, required=True)
-    parser.add_argument("--repo_id", default="local/heldout")
-    parser.add_argument("--episodes", type=episode_range, action="append", required=True,
-                        help="a split A:B (repeat the flag for more)")
-    parser.add_argument("--batches", type=int, default=20)
-    parser.add_argument("--batch_size", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--output", type=Path, help="a JSON file for the figures (overwritten)")
-    args = parser.parse_args()
-    if args.batches < 2 or args.batch_size < 1:
-        parser.error("--batches must be at least 2 (for an interval) and --batch_size at least 1")
+def main(argv: list[str] | None = None):
+    args = cli.argv(argv)
+    if (message := old_episodes_flag(args)) is not None:
+        raise cli.CLIError(PROG, message)
+    cfg = cli.parse(HeldoutLossConfig, args, PROG, cli.RENAMED_FLAGS | {"--repo_id": "--dataset.repo_id"})
+    checkpoint, root, repo_id = Path(cfg.policy.path), Path(cfg.dataset.root), cfg.dataset.repo_id
+    splits = [range(start, stop) for start, stop in cfg.episodes]
 
-    policy = RagDiffPolicy.from_pretrained(args.checkpoint).eval()
+    policy = RagDiffPolicy.from_pretrained(checkpoint).eval()
     policy.config.sampler = "dp"  # action_mse is the base's, unguided
-    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
-    meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
-    for split in args.episodes:
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    for split in splits:
         if split.stop > meta.total_episodes:
-            parser.error(f"--episodes {split.start}:{split.stop}: the dataset has {meta.total_episodes} episodes")
+            raise cli.CLIError(PROG, f"`--episodes` [{split.start},{split.stop}]: the dataset has "
+                                     f"{meta.total_episodes} episodes")
     delta_timestamps = resolve_delta_timestamps(policy.config, meta)
-    report = {"checkpoint": str(args.checkpoint), "dataset_root": str(args.dataset_root), "splits": {}}
-    for split in args.episodes:
-        dataset = LeRobotDataset(args.repo_id, root=args.dataset_root, episodes=list(split),
+    report = {"checkpoint": str(checkpoint), "dataset_root": str(root), "splits": {}}
+    for split in splits:
+        dataset = LeRobotDataset(repo_id, root=root, episodes=list(split),
                                  delta_timestamps=delta_timestamps)
-        terms = split_losses(policy, preprocessor, postprocessor, dataset, args.batches, args.batch_size, args.seed)
+        terms = split_losses(policy, preprocessor, postprocessor, dataset, cfg.batches, cfg.batch_size, cfg.seed)
         name = f"{split.start}:{split.stop}"
         report["splits"][name] = {k: dict(zip(("mean", "ci95_half_width"), t_interval(v)[:2]),
                                           batches=v)  # per batch: pair two checkpoints batch by batch
                                   for k, v in terms.items()}
         print(f"episodes {name}: " + "  ".join(f"{k} {s['mean']:.4f} ± {s['ci95_half_width']:.4f}"
                                                for k, s in report["splits"][name].items()))
-    if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps(report, indent=2))
+    if cfg.output:
+        output = Path(cfg.output)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

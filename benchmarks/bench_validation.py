@@ -16,19 +16,17 @@ A block is refused, too, where it would replay scenes the checkpoint was trained
 the episodes of its training dataset (its `train_config.json`), from the dataset's episode log. A
 DAgger base's rollouts ran on seeds 6000+ (`tasks.DAGGER_SEED`), so give its Q2 another `--first_seed`.
 `--overrides` are policy config overrides applied on top of the task's recipe (its evaluation sampling
-and guidance; pass `--defaults` to start from the checkpoint's own guidance instead). Prints one line
+and guidance; pass `--defaults=true` to start from the checkpoint's own guidance instead). Prints one line
 per mode; `--output=FILE.json` also writes each episode's scalar figures per mode (for paired
 comparisons: every mode samples an episode from the same noise).
 """
 
-from __future__ import annotations
-
-import argparse
 import dataclasses
 import json
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -40,6 +38,7 @@ from tqdm.auto import tqdm  # noqa: E402
 from lerobot_ragdiff.bench import protocols, tasks  # noqa: E402
 from lerobot_ragdiff.bench.pipeline import TaskPipeline  # noqa: E402
 from lerobot_ragdiff.recording import EPISODE_LOG, load_episode_log  # noqa: E402
+from lerobot_ragdiff.scripts import cli  # noqa: E402
 
 VALIDATION_SEED = 5000
 Q2_VALIDATION_SEED = 6000
@@ -59,42 +58,57 @@ def trained_seeds(checkpoint: Path) -> tuple[set[int], Path] | None:
     return {record["seed"] for record in load_episode_log(root)}, Path(root)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True)
-    parser.add_argument("--run", type=Path, default=Path("outputs/bench_full"),
-                        help="a benchmark output dir holding the task's checkpoint and PrefMem")
-    parser.add_argument("--checkpoint", type=Path, default=None,
-                        help="a pretrained_model dir to evaluate instead of the run's last checkpoint "
-                             "(e.g. an intermediate one, checkpoints/002000/pretrained_model)")
-    parser.add_argument("--modes", default="dp,ragdiff")
-    parser.add_argument("--episodes", type=int, default=12, help="episodes (Q2: users, three trials each)")
-    parser.add_argument("--first_seed", type=int, default=None,
-                        help=f"first env seed (default {VALIDATION_SEED}, Q2 {Q2_VALIDATION_SEED}): a fresh block of "
-                             f"validation episodes; it must stay clear of the benchmark's seeds "
-                             f"({BENCHMARK_SEEDS.start}-{BENCHMARK_SEEDS.stop - 1})")
-    parser.add_argument("--protocol", choices=("q1", "q2", "language"), default="q1")
-    parser.add_argument("--overrides", default="{}", help="JSON policy config overrides")
-    parser.add_argument("--defaults", action="store_true", help="ignore the guidance of the task's recipe")
-    parser.add_argument("--output", type=Path, default=None,
-                        help="a JSON file for each episode's scalar figures, per mode (overwritten)")
-    args = parser.parse_args()
+PROG = "bench_validation.py"
+
+
+@dataclasses.dataclass
+class ValidationConfig:
+    # The benchmark task (BedBathing or BedBathing-v0, pusht_constrained, ...).
+    task: str | None = None
+    # A benchmark output dir holding the task's checkpoint and PrefMem.
+    run: str = "outputs/bench_full"
+    # `--policy.path`: a pretrained_model dir to evaluate instead of the run's last checkpoint (e.g. an
+    # intermediate one, checkpoints/002000/pretrained_model).
+    policy: cli.PolicyPathConfig = dataclasses.field(default_factory=cli.PolicyPathConfig)
+    # Comma-separated sampler modes.
+    modes: str = "dp,ragdiff"
+    # Episodes (Q2: users, three trials each).
+    episodes: int = 12
+    # First env seed (default 5000, Q2 6000): a fresh block of validation
+    # episodes; it must stay clear of the benchmark's seeds (1000-3999).
+    first_seed: int | None = None
+    # q1, q2 or language.
+    protocol: str = "q1"
+    # Policy config overrides, a JSON object: `--overrides='{"guidance.attn_scale": 0.3}'`.
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # Ignore the guidance of the task's recipe.
+    defaults: bool = False
+    # A JSON file for each episode's scalar figures, per mode (overwritten).
+    output: str | None = None
+
+    def __post_init__(self):
+        if self.task is None:
+            raise ValueError("`--task` is required.")
+        if self.protocol not in ("q1", "q2", "language"):
+            raise ValueError(f"`--protocol` must be one of q1, q2, language. Got {self.protocol!r}.")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = cli.parse(ValidationConfig, cli.argv(argv), PROG)
     # As in lerobot-ragdiff-bench: batch-1 inference gains nothing from a second thread, and OpenMP
     # threads stall when a training or a bench shares the cores.
     torch.set_num_threads(1)
 
     task = tasks.parse_tasks(args.task)[0]
     modes = tasks.parse_modes(args.modes)
-    overrides = json.loads(args.overrides)
-    if not isinstance(overrides, dict):
-        raise SystemExit(f"--overrides must be a JSON object, got {args.overrides!r}")
+    overrides = args.overrides
     first = args.first_seed if args.first_seed is not None else (
         Q2_VALIDATION_SEED if args.protocol == "q2" else VALIDATION_SEED)
     if first < BENCHMARK_SEEDS.stop and first + args.episodes > BENCHMARK_SEEDS.start:
         raise SystemExit(f"--first_seed={first} with {args.episodes} episodes overlaps the benchmark's seeds "
                          f"{BENCHMARK_SEEDS.start}-{BENCHMARK_SEEDS.stop - 1}; tuning must not see them")
-    pipeline = TaskPipeline(task, tasks.BUDGETS["full"], args.run)
-    checkpoint = args.checkpoint or pipeline.checkpoint  # a given one is evaluated as it is
+    pipeline = TaskPipeline(task, tasks.BUDGETS["full"], Path(args.run))
+    checkpoint = Path(args.policy.path) if args.policy.path else pipeline.checkpoint  # a given one is evaluated as it is
     if not (checkpoint / "config.json").exists():
         raise SystemExit(f"No checkpoint for {task} at {checkpoint} (no config.json there)")
     trained = trained_seeds(checkpoint)
@@ -143,7 +157,7 @@ def main() -> None:
             written[mode] = {"overrides": applied,
                              "episodes": [{k: v for k, v in e.items() if not isinstance(v, (list, dict))}
                                           for e in episodes]}
-            args.output.write_text(json.dumps({"task": task, "protocol": args.protocol, "modes": written}, indent=1))
+            Path(args.output).write_text(json.dumps({"task": task, "protocol": args.protocol, "modes": written}, indent=1))
 
 
 if __name__ == "__main__":

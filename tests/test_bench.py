@@ -633,7 +633,7 @@ def test_validation_refuses_seeds_that_reach_the_benchmarks(flags, tmp_path, mon
         module.main()
     # A given checkpoint is the one evaluated, also for a task whose benchmark fits h_phi into a copy.
     monkeypatch.setattr("sys.argv", ["bench_validation.py", "--task=BedBathing", f"--run={tmp_path}",
-                                     f"--checkpoint={tmp_path / 'ckpt'}"])
+                                     f"--policy.path={tmp_path / 'ckpt'}"])
     with pytest.raises(SystemExit, match=f"No checkpoint for BedBathing-v0 at {tmp_path / 'ckpt'} "):
         module.main()
 
@@ -649,7 +649,7 @@ def test_validation_refuses_seeds_the_checkpoint_was_trained_on(tmp_path, monkey
     checkpoint.mkdir()
     (checkpoint / "config.json").write_text("{}")
     (checkpoint / "train_config.json").write_text(json.dumps({"dataset": {"root": str(dataset)}}))
-    argv = ["bench_validation.py", "--task=Serving", f"--run={tmp_path}", f"--checkpoint={checkpoint}", "--protocol=q2"]
+    argv = ["bench_validation.py", "--task=Serving", f"--run={tmp_path}", f"--policy.path={checkpoint}", "--protocol=q2"]
     monkeypatch.setattr("sys.argv", argv)
     with pytest.raises(SystemExit, match=r"replays 2 scenes .* \(env seeds 6000-6001 of .*dataset\); give another"):
         module.main()
@@ -683,10 +683,10 @@ def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_datas
     module = benchmark_script("bench_heldout_loss")
 
     def run(checkpoint, *splits, name="out.json"):
-        monkeypatch.setattr("sys.argv", ["bench_heldout_loss.py", f"--checkpoint={checkpoint}",
-                                         f"--dataset_root={root}", f"--repo_id={repo_id}", "--batches=2",
-                                         "--batch_size=8", *(f"--episodes={s}" for s in splits),
-                                         f"--output={tmp_path / name}"])
+        episodes = "[" + ",".join(f"[{s.replace(':', ',')}]" for s in splits) + "]"
+        monkeypatch.setattr("sys.argv", ["bench_heldout_loss.py", f"--policy.path={checkpoint}",
+                                         f"--dataset.root={root}", f"--dataset.repo_id={repo_id}", "--batches=2",
+                                         "--batch_size=8", f"--episodes={episodes}", f"--output={tmp_path / name}"])
         module.main()
         return json.loads((tmp_path / name).read_text())["splits"]
 
@@ -699,10 +699,10 @@ def test_heldout_loss_pairs_checkpoints_on_the_same_frames_and_noise(pusht_datas
     assert run(checkpoints[0], "2:3", name="again.json")["2:3"] == first["2:3"]
     other = run(checkpoints[1], "2:3", name="other.json")["2:3"]
     assert other["action_mse"]["mean"] != first["2:3"]["action_mse"]["mean"]
-    for bad, message in (("2:2", "need 0 <= A < B"), ("0-2", "takes A:B"), ("2:9", "the dataset has 3 episodes")):
-        with pytest.raises(SystemExit):
+    for bad, message in (("2:2", "need 0 <= A < B"), ("0:2,3", "Expected 2 items"), ("2:9", "the dataset has 3 episodes")):
+        with pytest.raises(SystemExit) as exit_info:
             run(checkpoints[0], bad)
-        assert message in capsys.readouterr().err
+        assert message in f"{exit_info.value.code}{capsys.readouterr().err}"
     assert len(first["2:3"]["action_mse"]["batches"]) == 2  # kept per batch, for pairing checkpoints
 
 
