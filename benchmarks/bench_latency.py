@@ -1,7 +1,7 @@
 """Per-chunk latency of every sampler mode against `dp` on one checkpoint, and retrieval latency/recall
 as PrefMem grows. Everything is measured side by side in one run.
 
-    .venv/bin/python benchmarks/bench_latency.py [--d_model=128 --n_layers=4 --steps=10 --sizes=1e3,1e4,1e5,1e6]
+    .venv/bin/python benchmarks/bench_latency.py [--d_model=128 --n_layers=4 --steps=10 --sizes="[1e3,1e4,1e5,1e6]"]
 
 Part 1 builds a ragdiff policy (random weights: latency does not depend on training) with a force head
 and a PrefMem, then times `predict_action_chunk` for each mode, for the optimised sampler (memory
@@ -12,7 +12,7 @@ revisited context): exact search and FAISS HNSW, p50/p99 over single queries, re
 exact, and bytes per entry.
 """
 
-import argparse
+import dataclasses
 import json
 import platform
 import time
@@ -27,7 +27,10 @@ from lerobot_ragdiff.configuration_ragdiff import SAMPLERS, GuidanceConfig, RagD
 from lerobot_ragdiff.memory.index import ExactIndex, FaissIndex
 from lerobot_ragdiff.memory.store import PrefMem
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+from lerobot_ragdiff.scripts import cli
 from timing import median_ms
+
+PROG = "bench_latency.py"
 
 REGION = {"regions": [{"kind": "circle", "center": [250.0, 250.0], "radius": 60.0}], "force_threshold": 5.0}
 
@@ -106,7 +109,7 @@ def trajectory_keys(rng, size: int, dim: int, episode_len: int) -> np.ndarray:
 def bench_retrieval(args, dim: int) -> dict:
     rng = np.random.default_rng(0)
     out = {}
-    for size in [int(float(s)) for s in args.sizes.split(",")]:
+    for size in [int(s) for s in args.sizes]:
         data = trajectory_keys(rng, size, dim, args.episode_len)
         # Queries near stored entries, as retrieval sees them: a revisited context plus noise of norm
         # `query_noise` (uniformly random unit vectors are the hardest case for any ANN index).
@@ -146,28 +149,41 @@ def bench_retrieval(args, dim: int) -> dict:
     return out
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--d_model", type=int, default=128)
-    parser.add_argument("--n_layers", type=int, default=4)
-    parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--scheduler", default="DDIM", choices=["DDPM", "DDIM"])
-    parser.add_argument("--batch", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: reproducible per-chunk latency)")
-    parser.add_argument("--sizes", default="1e3,1e4,1e5,1e6")
-    parser.add_argument("--queries", type=int, default=500)
-    parser.add_argument("--query_noise", type=float, default=0.05, help="norm of the noise added to stored keys")
-    parser.add_argument("--episode_len", type=int, default=100, help="entries per synthetic episode")
-    parser.add_argument("--skip_retrieval", action="store_true")
-    parser.add_argument("--skip_sampler", action="store_true")
-    parser.add_argument("--out", type=Path, default=Path("outputs/bench/latency.json"))
-    args = parser.parse_args()
+@dataclasses.dataclass
+class BenchLatencyConfig:
+    d_model: int = 128
+    n_layers: int = 4
+    steps: int = 10
+    # DDPM or DDIM.
+    scheduler: str = "DDIM"
+    batch: int = 1
+    repeats: int = 5
+    rounds: int = 5
+    # Torch threads (1: reproducible per-chunk latency).
+    threads: int = 1
+    # Memory sizes the retrieval is timed at.
+    sizes: list[float] = dataclasses.field(default_factory=lambda: [1e3, 1e4, 1e5, 1e6])
+    queries: int = 500
+    # Norm of the noise added to stored keys.
+    query_noise: float = 0.05
+    # Entries per synthetic episode.
+    episode_len: int = 100
+    skip_retrieval: bool = False
+    skip_sampler: bool = False
+    # A JSON file for the figures (overwritten).
+    output: str = "outputs/bench/latency.json"
+
+    def __post_init__(self):
+        if self.scheduler not in ("DDPM", "DDIM"):
+            raise ValueError(f"`--scheduler` must be DDPM or DDIM. Got {self.scheduler!r}.")
+
+
+def main(argv: list[str] | None = None):
+    args = cli.parse(BenchLatencyConfig, cli.argv(argv), PROG, cli.RENAMED_FLAGS | {"--out": "--output"})
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     report = {"date": date.today().isoformat(), "machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads",
-              "args": vars(args) | {"out": str(args.out)}}
+              "args": dataclasses.asdict(args)}
     if not args.skip_sampler:
         report["sampler"] = bench_sampler(args)
         print("| mode | optimised ms/chunk | × dp | naive reference ms/chunk | × dp |\n|---|---|---|---|---|")
@@ -176,8 +192,9 @@ def main():
               f"{r['reference_ratio_vs_dp']:.2f} |")
     if not args.skip_retrieval:
         report["retrieval"] = bench_retrieval(args, args.d_model)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    output = Path(args.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

@@ -2,17 +2,18 @@
 LeRobot's `diffusion` (U-Net) at a comparable parameter count, on the same data, in one run.
 
     .venv/bin/python benchmarks/bench_policy.py [--obs_type=environment_state_agent_pos] [--train_steps=30]
+        [--output=outputs/bench/policy.json]
 
 Both policies go through their own LeRobot pre-processors (normalisation) and the same optimizer; the
 U-Net's `down_dims` are picked so that its parameter count is closest to the transformer's.
 """
 
-import argparse
 import json
 import platform
 import statistics
 import tempfile
 import time
+from dataclasses import dataclass
 from datetime import date
 from pathlib import Path
 
@@ -27,7 +28,29 @@ from lerobot.configs.types import FeatureType
 
 from lerobot_ragdiff.configuration_ragdiff import RagDiffConfig
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy
+from lerobot_ragdiff.scripts import cli
 from lerobot_ragdiff.smoke_data import record_gym_pusht
+
+PROG = "bench_policy.py"
+
+
+@dataclass
+class BenchPolicyConfig:
+    # environment_state_agent_pos or pixels_agent_pos.
+    obs_type: str = "environment_state_agent_pos"
+    episodes: int = 10
+    train_steps: int = 30
+    batch_size: int = 64
+    inference_steps: int = 100
+    repeats: int = 10
+    d_model: int = 256
+    n_layers: int = 4
+    # A JSON file for the figures (overwritten).
+    output: str = "outputs/bench/policy.json"
+
+    def __post_init__(self):
+        if self.obs_type not in ("environment_state_agent_pos", "pixels_agent_pos"):
+            raise ValueError(f"`--obs_type` must be environment_state_agent_pos or pixels_agent_pos. Got {self.obs_type!r}.")
 from timing import median_ms
 
 UNET_CANDIDATES = [(64, 128, 256), (96, 192, 384), (128, 256, 512), (160, 320, 640), (192, 384, 768),
@@ -84,19 +107,9 @@ def bench_inference(policy, preprocessor, ds, repeats: int) -> float:
     return median_ms(lambda: policy.predict_action_chunk(batch), repeats)
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--obs_type", default="environment_state_agent_pos",
-                        choices=["environment_state_agent_pos", "pixels_agent_pos"])
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--train_steps", type=int, default=30)
-    parser.add_argument("--batch_size", type=int, default=64)
-    parser.add_argument("--inference_steps", type=int, default=100)
-    parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--d_model", type=int, default=256)
-    parser.add_argument("--n_layers", type=int, default=4)
-    parser.add_argument("--out", type=Path, default=Path("outputs/bench/policy.json"))
-    args = parser.parse_args()
+def main(argv: list[str] | None = None):
+    args = cli.parse(BenchPolicyConfig, cli.argv(argv), PROG, cli.RENAMED_FLAGS | {"--out": "--output"})
+    output = Path(args.output)
     torch.manual_seed(0)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -121,8 +134,8 @@ def main():
     report = {"date": date.today().isoformat(), "machine": f"{platform.processor() or platform.machine()}, "
               f"{torch.get_num_threads()} torch threads", "args": {k: str(v) for k, v in vars(args).items()},
               "results": results}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(report, indent=2))
     r, d = results["ragdiff"], results["diffusion"]
     print(f"| policy | architecture | params | train samples/s (batch {args.batch_size}) | "
           f"chunk latency ms ({args.inference_steps} steps, batch 1) |")
