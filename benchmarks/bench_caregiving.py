@@ -1,20 +1,18 @@
 """Caregiving suite benchmark: control steps per second per task (state-only and with both 96x96
 cameras), and the scripted experts' success / violation rates, careful vs careless.
 
-    .venv/bin/python benchmarks/bench_caregiving.py [--seeds=20] [--speed_steps=200] [--tasks ...]
+    .venv/bin/python benchmarks/bench_caregiving.py [--seeds=20] [--speed_steps=200] [--tasks="[BedBathing-v0,Serving-v0]"]
 
 Prints a markdown table (the one in docs/benchmarks.md) with the machine and the date, and writes the
 figures (with their 95 % intervals: Wilson for the success rate, t for the violation rates) to
 outputs/bench/caregiving.json.
 """
 
-from __future__ import annotations
-
-import argparse
 import json
 import os
 import platform
 import time
+from dataclasses import dataclass, field
 from datetime import date
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -24,7 +22,26 @@ import numpy as np  # noqa: E402
 
 import gym_caregiving  # noqa: E402,F401
 from gym_caregiving import TASKS, make_expert  # noqa: E402
+from lerobot_ragdiff.scripts import cli  # noqa: E402
 from lerobot_ragdiff.stats import mean_summary, rate_summary  # noqa: E402
+
+PROG = "bench_caregiving.py"
+
+
+@dataclass
+class BenchCaregivingConfig:
+    # Expert episodes (env seeds 0 to seeds-1) per variant.
+    seeds: int = 20
+    # Control steps per speed run.
+    speed_steps: int = 200
+    tasks: list[str] = field(default_factory=lambda: list(TASKS))
+    # A JSON file for the figures (overwritten); empty: none.
+    json: str = "outputs/bench/caregiving.json"
+
+    def __post_init__(self):
+        unknown = [t for t in self.tasks if t not in TASKS]
+        if unknown:
+            raise ValueError(f"Unknown task(s) {unknown}; choose from {', '.join(TASKS)}.")
 
 
 def run_expert(task: str, careful: bool, seeds: range) -> dict:
@@ -78,13 +95,8 @@ def steps_per_second(task: str, obs_type: str, n_steps: int, repeats: int = 3) -
     return best
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--speed_steps", type=int, default=200)
-    ap.add_argument("--tasks", nargs="*", default=list(TASKS))
-    ap.add_argument("--json", default="outputs/bench/caregiving.json")
-    args = ap.parse_args()
+def main(argv: list[str] | None = None):
+    args = cli.parse(BenchCaregivingConfig, cli.argv(argv), PROG)
     results = {}
     for task in args.tasks:
         r = {"careful": run_expert(task, True, range(args.seeds)),

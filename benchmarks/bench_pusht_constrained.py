@@ -7,19 +7,19 @@
    limit, no region) and on the default population of constrained users, over seeded episodes of at
    most 300 steps.
 
-    .venv/bin/python benchmarks/bench_pusht_constrained.py [--episodes 50] [--steps 3000] [--rounds 5]
+    .venv/bin/python benchmarks/bench_pusht_constrained.py [--episodes=50] [--steps=3000] [--rounds=5]
 
 Prints a markdown table and writes JSON (and a bar chart of the rates, with their 95 % intervals: Wilson
-for the success rate, t for the rest) under ``outputs/bench/``;
-``--picture PATH`` also renders the picture of the env used in ``docs/pusht_constrained.md``.
+for the success rate, t for the rest) under ``--output_dir`` (default ``outputs/bench/``);
+``--picture=PATH`` also renders the picture of the env used in ``docs/pusht_constrained.md``.
 """
 
-import argparse
 import json
 import math
 import platform
 import statistics
 import time
+from dataclasses import asdict, dataclass
 from datetime import date
 from pathlib import Path
 
@@ -32,9 +32,28 @@ import gym_pusht_constrained  # noqa: F401
 from gym_pusht_constrained import ENV_ID, make_expert
 
 from lerobot_ragdiff.figures import pyplot, save_figure
+from lerobot_ragdiff.scripts import cli
 from lerobot_ragdiff.stats import mean_summary, rate_summary
 
 PLAIN_ID = "gym_pusht/PushT-v0"
+PROG = "bench_pusht_constrained.py"
+
+
+@dataclass
+class BenchPushTConstrainedConfig:
+    # Expert episodes per setting.
+    episodes: int = 50
+    # Episode k uses env seed seed + k.
+    seed: int = 1000
+    # Control steps per timing round.
+    steps: int = 3000
+    # Interleaved timing rounds.
+    rounds: int = 10
+    # Also time pixels_agent_pos (rendering).
+    pixels: bool = False
+    output_dir: str = "outputs/bench"
+    # Render the docs picture to this PNG.
+    picture: str | None = None
 
 
 def time_steps(env, actions) -> float:
@@ -128,20 +147,12 @@ def bar_chart(results: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=50, help="expert episodes per setting")
-    parser.add_argument("--seed", type=int, default=1000, help="episode k uses env seed seed + k")
-    parser.add_argument("--steps", type=int, default=3000, help="control steps per timing round")
-    parser.add_argument("--rounds", type=int, default=10, help="interleaved timing rounds")
-    parser.add_argument("--pixels", action="store_true", help="also time pixels_agent_pos (rendering)")
-    parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
-    parser.add_argument("--picture", type=Path, default=None, help="render the docs picture to this PNG")
-    args = parser.parse_args()
-
-    args.out.mkdir(parents=True, exist_ok=True)
+def main(argv: list[str] | None = None):
+    args = cli.parse(BenchPushTConstrainedConfig, cli.argv(argv), PROG)
+    out = Path(args.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
     report = {"date": str(date.today()), "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-              "python": platform.python_version(), "args": {k: str(v) for k, v in vars(args).items()}}
+              "python": platform.python_version(), "args": {k: str(v) for k, v in asdict(args).items()}}
 
     report["speed"] = [bench_speed("environment_state_agent_pos", args.steps, args.rounds)]
     if args.pixels:
@@ -176,12 +187,12 @@ def main():
         print(f"| {name} | {fmt(r['is_success'], 2)} | {fmt(r['force_violation_rate'], 3)} "
               f"| {fmt(r['afford_violation_rate'], 3)} | {r['n_steps']['mean']:.0f} |")
 
-    (args.out / "pusht_constrained.json").write_text(json.dumps(report, indent=2))
-    bar_chart({k: v for k, v in report["expert"].items()}, args.out / "pusht_constrained_expert.png")
+    (out / "pusht_constrained.json").write_text(json.dumps(report, indent=2))
+    bar_chart({k: v for k, v in report["expert"].items()}, out / "pusht_constrained_expert.png")
     if args.picture is not None:
-        render_picture(args.picture)
+        render_picture(Path(args.picture))
         print(f"picture: {args.picture}")
-    print(f"results: {args.out / 'pusht_constrained.json'}")
+    print(f"results: {out / 'pusht_constrained.json'}")
 
 
 if __name__ == "__main__":
