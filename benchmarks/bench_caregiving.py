@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None):
     for task in args.tasks:
         r = {"careful": run_expert(task, True, range(args.seeds)),
              "careless": run_expert(task, False, range(args.seeds)),
-             "sps_state": steps_per_second(task, "state", args.speed_steps),
+             "sps_state": steps_per_second(task, "environment_state_agent_pos", args.speed_steps),
              "sps_pixels": steps_per_second(task, "pixels_agent_pos", args.speed_steps)}
         results[task] = r
         print(task, json.dumps(r), flush=True)
