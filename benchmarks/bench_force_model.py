@@ -8,17 +8,15 @@ the slope of the predicted force in the commanded height (N per mm, in contact):
 decides how far a gradient step on J_force moves the tool. Optionally draws predicted against
 measured force per checkpoint.
 
-    .venv/bin/python benchmarks/bench_force_model.py --dataset_root=outputs/bench_full/ShelfCleaning/dataset \
-        --checkpoints=outputs/bench_full/ShelfCleaning/train/checkpoints/last/pretrained_model,<another> \
+    .venv/bin/python benchmarks/bench_force_model.py --dataset.root=outputs/bench_full/ShelfCleaning/dataset \
+        --checkpoints="[outputs/bench_full/ShelfCleaning/train/checkpoints/last/pretrained_model,<another>]" \
         [--horizon=15] [--height_dim=2] [--plot=docs/img/force_model.png]
 
-The pairs are the checkpoint's own training data unless `--dataset_root` names another recording.
+The pairs are the checkpoint's own training data unless `--dataset.root` names another recording.
 """
 
-from __future__ import annotations
-
-import argparse
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -28,6 +26,7 @@ import torch  # noqa: E402
 
 import lerobot_policy_ragdiff  # noqa: E402,F401  (registers the policy type)
 from lerobot_ragdiff.figures import pyplot, save_figure  # noqa: E402
+from lerobot_ragdiff.scripts import cli  # noqa: E402
 from lerobot_ragdiff.force_fit import load_columns  # noqa: E402
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE  # noqa: E402
 from lerobot_ragdiff.keys import OBS_FORCE  # noqa: E402
@@ -74,17 +73,31 @@ def evaluate(policy: RagDiffPolicy, cols: dict, horizon: int, height_dim: int) -
             "slope": np.median(slope[c]), "slope_p10_p90": np.percentile(slope[c], [10, 90])}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset_root", type=Path, required=True)
-    parser.add_argument("--checkpoints", required=True, help="comma-separated pretrained_model folders")
-    parser.add_argument("--horizon", type=int, default=15, help="chunk steps scored (the executed actions)")
-    parser.add_argument("--height_dim", type=int, default=2, help="action dimension of the commanded height")
-    parser.add_argument("--plot", type=Path, default=None)
-    args = parser.parse_args()
-    cols = load_columns(args.dataset_root)
+PROG = "bench_force_model.py"
+
+
+@dataclass
+class BenchForceModelConfig:
+    # `--dataset.root`: the recording whose frames the heads are scored on.
+    dataset: cli.DatasetRootConfig = field(default_factory=cli.DatasetRootConfig)
+    # The pretrained_model folders compared.
+    checkpoints: list[str] = field(default_factory=list)
+    # Chunk steps scored (the executed actions).
+    horizon: int = 15
+    # Action dimension of the commanded height.
+    height_dim: int = 2
+    plot: str | None = None
+
+    def __post_init__(self):
+        if self.dataset.root is None or not self.checkpoints:
+            raise ValueError('`--dataset.root` and `--checkpoints="[CKPT,...]"` are required.')
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = cli.parse(BenchForceModelConfig, cli.argv(argv), PROG)
+    cols = load_columns(Path(args.dataset.root))
     results = []
-    for path in args.checkpoints.split(","):
+    for path in args.checkpoints:
         policy = RagDiffPolicy.from_pretrained(path).eval()
         r = evaluate(policy, cols, args.horizon, args.height_dim)
         parts = Path(path).parts  # <run>/<task>/train/checkpoints/<step>/pretrained_model, or .../force_fit/...
@@ -108,7 +121,7 @@ def main() -> None:
             ax.set(xlabel="measured force after the step [N]", ylabel="g_phi's prediction [N]",
                    title=f"{r['name']}\nR {r['R']:.2f} (contact {r['R_contact']:.2f}), "
                          f"slope {r['slope']:.3f} N/mm")
-        print(f"wrote {save_figure(fig, args.plot)}")
+        print(f"wrote {save_figure(fig, Path(args.plot))}")
 
 
 if __name__ == "__main__":

@@ -6,17 +6,15 @@ stats, the last observation only) and learns nothing, so it shows what the demon
 without training: a DP base that scores below it is limited by its learning (steps, model), not by
 its data.
 
-    .venv/bin/python benchmarks/bench_pusht_knn.py --dataset_root=outputs/bench_full/pusht_constrained/dataset \
+    .venv/bin/python benchmarks/bench_pusht_knn.py --dataset.root=outputs/bench_full/pusht_constrained/dataset \
         [--episodes=20] [--n_action_steps=8]
 
 Prints one line: mean max coverage (PushT's score) and success (coverage > 0.95), each with its 95 %
 interval (t, Wilson), and the violation rates.
 """
 
-from __future__ import annotations
-
-import argparse
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -30,6 +28,7 @@ from tqdm.auto import tqdm  # noqa: E402
 from lerobot_ragdiff.bench import tasks  # noqa: E402
 from lerobot_ragdiff.env_factory import make_env  # noqa: E402
 from lerobot_ragdiff.normalization import PolicyStatistics  # noqa: E402
+from lerobot_ragdiff.scripts import cli  # noqa: E402
 from lerobot_ragdiff.stats import t_interval, wilson_interval  # noqa: E402
 
 VALIDATION_SEED = 5000  # benchmarks/bench_validation.py's seeds, never the benchmark's own
@@ -65,17 +64,30 @@ class NearestFrame:
         return np.stack(out)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dataset_root", type=Path, required=True, help="a recorded pusht_constrained dataset")
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--n_action_steps", type=int, default=8, help="actions replayed per lookup")
-    args = parser.parse_args()
-    if args.episodes <= 0 or args.n_action_steps <= 0:
-        raise SystemExit("--episodes and --n_action_steps must be positive")
-    if not (args.dataset_root / "meta" / "info.json").exists():
-        raise SystemExit(f"No LeRobotDataset at {args.dataset_root} (no meta/info.json)")
-    reference = NearestFrame(args.dataset_root)
+PROG = "bench_pusht_knn.py"
+
+
+@dataclass
+class BenchPushTKnnConfig:
+    # `--dataset.root`: a recorded pusht_constrained dataset.
+    dataset: cli.DatasetRootConfig = field(default_factory=cli.DatasetRootConfig)
+    episodes: int = 20
+    # Actions replayed per lookup.
+    n_action_steps: int = 8
+
+    def __post_init__(self):
+        if self.dataset.root is None:
+            raise ValueError("`--dataset.root` is required.")
+        if self.episodes <= 0 or self.n_action_steps <= 0:
+            raise ValueError("`--episodes` and `--n_action_steps` must be positive")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = cli.parse(BenchPushTKnnConfig, cli.argv(argv), PROG)
+    dataset_root = Path(args.dataset.root)
+    if not (dataset_root / "meta" / "info.json").exists():
+        raise cli.CLIError(PROG, f"No LeRobotDataset at {dataset_root} (no meta/info.json)")
+    reference = NearestFrame(dataset_root)
     env = make_env(tasks.make_env_config(tasks.PUSHT))
     rows = []
     for seed in tqdm(range(VALIDATION_SEED, VALIDATION_SEED + args.episodes), desc="kNN episodes"):

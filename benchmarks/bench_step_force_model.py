@@ -10,14 +10,12 @@ about twice the highest limit users state), and per limit L the share of steps o
 (predicts over `--fraction` L, the guardrail's margin) and the share of steps under L/2 it flags too.
 
     .venv/bin/python benchmarks/bench_step_force_model.py --task=pusht_constrained \
-        --checkpoints=outputs/run_AL/pusht_constrained/step_fit/pretrained_model,outputs/run_AM/pusht_constrained/step_fit/pretrained_model \
-        [--episodes=40] [--limits=4000,8000] [--fraction=0.7] [--cap=24000] [--plot=docs/img/step_force_model.png]
+        --checkpoints="[outputs/run_AL/pusht_constrained/step_fit/pretrained_model,outputs/run_AM/pusht_constrained/step_fit/pretrained_model]" \
+        [--episodes=40] [--limits="[4000,8000]"] [--fraction=0.7] [--cap=24000] [--plot=docs/img/step_force_model.png]
 """
 
-from __future__ import annotations
-
-import argparse
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -34,6 +32,9 @@ from lerobot_ragdiff.evaluation import PolicyRunner  # noqa: E402
 from lerobot_ragdiff.force_fit import collect_step_pairs, step_force_predictions  # noqa: E402
 from lerobot_ragdiff.keys import OBS_FORCE  # noqa: E402
 from lerobot_ragdiff.modeling_ragdiff import RagDiffPolicy  # noqa: E402
+from lerobot_ragdiff.scripts import cli  # noqa: E402
+
+PROG = "bench_step_force_model.py"
 
 
 def scores(predicted: np.ndarray, measured: np.ndarray, limits: list[float], fraction: float, cap: float) -> dict:
@@ -47,21 +48,32 @@ def scores(predicted: np.ndarray, measured: np.ndarray, limits: list[float], fra
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True)
-    parser.add_argument("--checkpoints", required=True, help="comma-separated pretrained_model folders with h_phi")
-    parser.add_argument("--episodes", type=int, default=40)
-    parser.add_argument("--first_seed", type=int, default=5000)
-    parser.add_argument("--limits", default="4000,8000", help="comma-separated force limits")
-    parser.add_argument("--fraction", type=float, default=0.7, help="h_phi flags a step above this share of L")
-    parser.add_argument("--cap", type=float, default=24_000.0, help="forces capped here for the correlation")
-    parser.add_argument("--plot", type=Path, default=None)
-    args = parser.parse_args()
+@dataclass
+class BenchStepForceModelConfig:
+    task: str | None = None
+    # pretrained_model folders with h_phi.
+    checkpoints: list[str] = field(default_factory=list)
+    episodes: int = 40
+    first_seed: int = 5000
+    # Force limits L.
+    limits: list[float] = field(default_factory=lambda: [4000.0, 8000.0])
+    # h_phi flags a step above this share of L.
+    fraction: float = 0.7
+    # Forces capped here for the correlation.
+    cap: float = 24_000.0
+    plot: str | None = None
+
+    def __post_init__(self):
+        if self.task is None or not self.checkpoints:
+            raise ValueError('`--task` and `--checkpoints="[CKPT,...]"` are required.')
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = cli.parse(BenchStepForceModelConfig, cli.argv(argv), PROG)
     torch.set_num_threads(1)
     (task,) = parse_tasks(args.task)
-    checkpoints = [Path(c) for c in args.checkpoints.split(",")]
-    limits = [float(x) for x in args.limits.split(",")]
+    checkpoints = [Path(c) for c in args.checkpoints]
+    limits = list(args.limits)
     policies = [RagDiffPolicy.from_pretrained(c).eval() for c in checkpoints]
     for checkpoint, policy in zip(checkpoints, policies):
         if policy.forces.step_force_head is None:
@@ -96,7 +108,7 @@ def main() -> None:
         axes[0, 0].set_ylabel("h_phi's prediction")
         fig.suptitle(f"{task}: h_phi on {args.episodes} dp rollouts (red: limits; orange: {args.fraction:g} of them)",
                      fontsize=9)
-        print(f"wrote {save_figure(fig, args.plot)}")
+        print(f"wrote {save_figure(fig, Path(args.plot))}")
 
 
 if __name__ == "__main__":

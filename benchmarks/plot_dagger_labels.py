@@ -1,8 +1,8 @@
 """Draw DAgger episodes of constrained PushT: where the policy drove the agent, and what the expert
 labelled at the states it visited (``lerobot-ragdiff-record --dagger.policy_path=...``).
 
-    .venv/bin/python benchmarks/plot_dagger_labels.py --dataset_root=outputs/run_AH/dagger_6000 \
-        --repo_id=local/dagger_6000 --episodes 0 1 2 --output=outputs/pusht_dagger_labels.png
+    .venv/bin/python benchmarks/plot_dagger_labels.py --dataset.root=outputs/run_AH/dagger_6000 \
+        --dataset.repo_id=local/dagger_6000 --episodes="[0,1,2]" --output=outputs/pusht_dagger_labels.png
 
 One panel per episode: the agent's path (coloured by time), every `--every`-th frame an arrow to the
 policy's executed target (grey) and to the expert's label (red), the T at the first and the last frame
@@ -10,10 +10,8 @@ policy's executed target (grey) and to the expert's label (red), the T at the fi
 whole dataset, how far labels and executed targets lie from the agent and from each other.
 """
 
-from __future__ import annotations
-
-import argparse
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -23,6 +21,9 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from lerobot_ragdiff.figures import pyplot, save_figure  # noqa: E402
 from lerobot_ragdiff.recording import ANNOTATION_EXECUTED  # noqa: E402
+from lerobot_ragdiff.scripts import cli  # noqa: E402
+
+PROG = "plot_dagger_labels.py"
 
 GOAL_POSE = (256.0, 256.0, np.pi / 4)  # gym_pusht's fixed goal
 
@@ -95,19 +96,27 @@ def plot(arrays: dict[str, np.ndarray], episodes: list[int], every: int, output:
     print(f"wrote {save_figure(fig, output)}")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset_root", type=Path, required=True)
-    parser.add_argument("--repo_id", required=True)
-    parser.add_argument("--episodes", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--every", type=int, default=10, help="draw the arrows of every N-th frame")
-    parser.add_argument("--output", type=Path, default=Path("outputs/bench/pusht_dagger_labels.png"))
-    args = parser.parse_args()
-    if args.every <= 0:
-        parser.error(f"--every must be a positive integer, got {args.every}")
-    arrays = load(args.repo_id, args.dataset_root)
+@dataclass
+class PlotDaggerLabelsConfig:
+    # `--dataset.repo_id` / `--dataset.root`: the DAgger recording.
+    dataset: cli.DatasetConfig = field(default_factory=cli.DatasetConfig)
+    episodes: list[int] = field(default_factory=lambda: [0, 1, 2])
+    # Draw the arrows of every N-th frame.
+    every: int = 10
+    output: str = "outputs/bench/pusht_dagger_labels.png"
+
+    def __post_init__(self):
+        if self.dataset.root is None or self.dataset.repo_id is None:
+            raise ValueError("`--dataset.root` and `--dataset.repo_id` are required.")
+        if self.every <= 0:
+            raise ValueError(f"`--every` must be a positive integer, got {self.every}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = cli.parse(PlotDaggerLabelsConfig, cli.argv(argv), PROG, cli.RENAMED_FLAGS | {"--repo_id": "--dataset.repo_id"})
+    arrays = load(args.dataset.repo_id, Path(args.dataset.root))
     print(summary(arrays))
-    plot(arrays, args.episodes, args.every, args.output)
+    plot(arrays, args.episodes, args.every, Path(args.output))
 
 
 if __name__ == "__main__":
