@@ -28,22 +28,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_ragdiff.scripts import cli
+from lerobot_ragdiff.scripts.cli import DatasetRootConfig, PolicyPathConfig
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 PROG = "lerobot-ragdiff-fit-force"
-
-
-@dataclass
-class PolicyPathConfig:
-    # The checkpoint to fit (`pretrained_model` folder); it is kept as it is.
-    path: str | None = None
-
-
-@dataclass
-class DatasetRootConfig:
-    # A LeRobotDataset whose frames g_phi is fitted on.
-    root: str | None = None
 
 
 @dataclass

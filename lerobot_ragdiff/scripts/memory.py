@@ -21,22 +21,10 @@ from typing import Any
 import numpy as np
 
 from lerobot_ragdiff.scripts import cli
+from lerobot_ragdiff.scripts.cli import DatasetConfig, PolicyPathConfig
 
 PROG = "lerobot-ragdiff-memory"
 RENAMED = cli.RENAMED_FLAGS | {"--path": "--memory.path", "--no_copy_dataset": "--copy_dataset=false"}
-
-
-@dataclass
-class PolicyPathConfig:
-    # A ragdiff checkpoint (`pretrained_model` folder).
-    path: str | None = None
-
-
-@dataclass
-class DatasetConfig:
-    repo_id: str | None = None
-    # Local folder of the LeRobotDataset.
-    root: str | None = None
 
 
 @dataclass
