@@ -1,6 +1,7 @@
 """Behaviour pinned across refactors: what the shipped demo checkpoint and memory do, recorded once.
 
-Two records in `tests/pinned/`:
+Two records in `tests/pinned/`, checked here (PushT), in test_pinned_caregiving.py and in
+test_pinned_demo.py (three files, so that pytest's workers run them side by side):
 - `chunks.safetensors`: the actions every sampler mode executes in the first steps of seeded
   constrained-PushT episodes, driven by LeRobot's own `lerobot-eval` rollout (its env factory, env and
   policy processors, `select_action`), so the record does not depend on the project's episode loop;
@@ -107,14 +108,21 @@ def _rollout_actions(mode: str, memory: Path, checkpoint: Path = ASSETS / "check
     return np.stack(actions)
 
 
-def _all_rollouts(tmp: Path) -> dict[str, np.ndarray]:
-    """PushT's rollouts under every mode (key: mode) and each caregiving pin's (key: task/mode)."""
+def _pusht_rollouts(tmp: Path) -> dict[str, np.ndarray]:
+    """PushT's rollouts under every mode, keyed by mode."""
     torch.set_num_threads(1)
     out = {}
     for mode in MODES:
         memory = tmp / f"prefmem_{mode}"  # a copy: statements may update a memory
         shutil.copytree(ASSETS / "prefmem", memory)
         out[mode] = _rollout_actions(mode, memory)
+    return out
+
+
+def _caregiving_rollouts(tmp: Path) -> dict[str, np.ndarray]:
+    """Each caregiving pin's rollouts under every mode but CG, keyed by task/mode."""
+    torch.set_num_threads(1)
+    out = {}
     for task, spec in CAREGIVING_PINS.items():
         for mode in MODES:
             if mode == "cg":  # no classifier: these checkpoints have no training-time constraint
@@ -125,6 +133,19 @@ def _all_rollouts(tmp: Path) -> dict[str, np.ndarray]:
                 mode, memory, PINNED / "caregiving" / task / "policy", _caregiving_env_config(task),
                 CAREGIVING_SEEDS, CAREGIVING_STEPS, spec["guidance"])
     return out
+
+
+def _all_rollouts(tmp: Path) -> dict[str, np.ndarray]:
+    return _pusht_rollouts(tmp) | _caregiving_rollouts(tmp)
+
+
+def assert_pinned_actions(got: dict[str, np.ndarray]) -> None:
+    from safetensors.numpy import load_file
+
+    pinned = load_file(PINNED / "chunks.safetensors")
+    for key, actions in got.items():
+        np.testing.assert_allclose(actions, pinned[key], rtol=ACTION_RTOL, atol=ACTION_ATOL,
+                                   err_msg=f"{key!r} changed its actions")
 
 
 def _demo_results(tmp: Path) -> dict:
@@ -150,21 +171,8 @@ def _assert_close(pinned, got, path: str = "") -> None:
         assert got == pinned, f"{path}: {got!r} != {pinned!r}"
 
 
-def test_every_sampler_mode_executes_the_pinned_actions(tmp_path):
-    from safetensors.numpy import load_file
-
-    pinned = load_file(PINNED / "chunks.safetensors")
-    got = _all_rollouts(tmp_path)
-    assert set(got) == set(pinned)
-    for key in pinned:
-        np.testing.assert_allclose(got[key], pinned[key], rtol=ACTION_RTOL, atol=ACTION_ATOL,
-                                   err_msg=f"{key!r} changed its actions")
-
-
-@pytest.mark.slow
-def test_demo_reports_the_pinned_results(tmp_path):
-    pinned = json.loads((PINNED / "demo_results.json").read_text())
-    _assert_close(pinned, _demo_results(tmp_path))
+def test_every_sampler_mode_executes_the_pinned_actions_on_pusht(tmp_path):
+    assert_pinned_actions(_pusht_rollouts(tmp_path))
 
 
 def _record() -> None:
